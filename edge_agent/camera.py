@@ -1,0 +1,223 @@
+"""Camera sources behind one interface.
+
+A source runs its own capture thread at the camera rate and keeps only the newest frame; the edge
+reads it with ``read_latest(max_age_s)``, which raises instead of handing back a stale picture. Frame
+age is measured on the edge's monotonic clock (``time.monotonic``), never on wall-clock time.
+
+Exceptions::
+
+    CameraError
+     ├── CameraUnavailableError   the device or file cannot be opened / stopped delivering
+     └── CameraStaleError         the newest frame is older than the caller allows
+
+Sources are chosen by name (``opencv``, ``file``; the simulator registers ``sim`` from the
+composition root) with lazy imports, like python-can's interface table.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.config import CameraConfig
+
+
+class CameraError(RuntimeError):
+    """Base of camera failures."""
+
+
+class CameraUnavailableError(CameraError):
+    """The camera cannot be opened or has stopped delivering frames."""
+
+
+class CameraStaleError(CameraError):
+    """The newest frame is older than the caller's limit."""
+
+
+@dataclass(frozen=True, slots=True)
+class Frame:
+    image: np.ndarray  # H×W×3 uint8, BGR (OpenCV order)
+    captured_mono: float  # time.monotonic() when it was grabbed
+    index: int  # increasing per source
+
+    def age_s(self, now: float | None = None) -> float:
+        return (time.monotonic() if now is None else now) - self.captured_mono
+
+
+FrameListener = Callable[[Frame], None]
+
+
+class CameraSource(ABC):
+    """A camera that grabs frames in its own thread at ``fps`` and keeps the newest one.
+
+    Subclasses implement ``_open``, ``_grab`` (return one BGR image or ``None`` when no frame came)
+    and ``_close``. Listeners registered with ``add_listener`` are called in the capture thread for
+    every new frame: that is where camera-rate checks (the local wall-contact detector) run.
+    """
+
+    def __init__(self, fps: float = 30.0) -> None:
+        self.fps = fps
+        self._latest: Frame | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._listeners: list[FrameListener] = []
+        self._index = 0
+        self.error: BaseException | None = None
+
+    @abstractmethod
+    def _open(self) -> None: ...
+
+    @abstractmethod
+    def _grab(self) -> np.ndarray | None: ...
+
+    def _close(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+    def add_listener(self, listener: FrameListener) -> None:
+        self._listeners.append(listener)
+
+    def start(self) -> None:
+        """Open the device and start capturing. Raises ``CameraUnavailableError``."""
+        self._open()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"camera-{type(self).__name__}", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close()
+
+    def read_latest(self, max_age_s: float) -> Frame:
+        """The newest frame. Raises ``CameraStaleError`` if it is older than ``max_age_s``."""
+        with self._lock:
+            frame = self._latest
+        if frame is None:
+            raise CameraStaleError("no frame received yet: check the camera connection")
+        age = frame.age_s()
+        if age > max_age_s:
+            raise CameraStaleError(f"newest frame is {age * 1000:.0f} ms old (limit {max_age_s * 1000:.0f} ms)")
+        return frame
+
+    def _run(self) -> None:
+        period = 1.0 / self.fps
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                image = self._grab()
+            except Exception as exc:  # a dying device: keep the error, stop delivering
+                self.error = exc
+                return
+            if image is not None:
+                frame = Frame(image, time.monotonic(), self._index)
+                self._index += 1
+                with self._lock:
+                    self._latest = frame
+                for listener in self._listeners:
+                    listener(frame)
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
+
+
+class OpenCVCamera(CameraSource):
+    """A capture device through OpenCV (``cv2.VideoCapture``), resized to the configured size."""
+
+    def __init__(self, device: str | int, width: int, height: int, fps: float) -> None:
+        super().__init__(fps)
+        self.device = int(device) if isinstance(device, str) and device.isdigit() else device
+        self.width, self.height = width, height
+        self._cap: object | None = None
+
+    def _open(self) -> None:
+        import cv2
+
+        cap = cv2.VideoCapture(self.device)
+        if not cap.isOpened():
+            raise CameraUnavailableError(f"cannot open camera {self.device!r}: check the cable and the device path")
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        self._cap = cap
+
+    def _grab(self) -> np.ndarray | None:
+        import cv2
+
+        ok, image = self._cap.read()  # type: ignore[attr-defined]
+        if not ok:
+            return None
+        if image.shape[1] != self.width or image.shape[0] != self.height:
+            image = cv2.resize(image, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return image
+
+    def _close(self) -> None:
+        if self._cap is not None:
+            self._cap.release()  # type: ignore[attr-defined]
+            self._cap = None
+
+
+class VideoFileCamera(OpenCVCamera):
+    """A recorded video played at the camera rate, looping at its end."""
+
+    def __init__(self, path: str, width: int, height: int, fps: float) -> None:
+        super().__init__(path, width, height, fps)
+
+    def _grab(self) -> np.ndarray | None:
+        import cv2
+
+        image = super()._grab()
+        if image is None:  # end of file: loop
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)  # type: ignore[attr-defined]
+            image = super()._grab()
+            if image is None:
+                raise CameraUnavailableError(f"video file {self.device!r} delivers no frames")
+        return image
+
+
+CameraFactory = Callable[[CameraConfig], CameraSource]
+
+# name -> "module:callable" (lazy) or a factory registered at run time by the composition root.
+CAMERA_SOURCES: dict[str, str | CameraFactory] = {
+    "opencv": "edge_agent.camera:_opencv_from_config",
+    "file": "edge_agent.camera:_file_from_config",
+}
+
+
+def _opencv_from_config(config: CameraConfig) -> CameraSource:
+    return OpenCVCamera(config.device, config.width, config.height, config.fps)
+
+
+def _file_from_config(config: CameraConfig) -> CameraSource:
+    if not config.path:
+        raise CameraUnavailableError("camera.source = 'file' needs camera.path")
+    return VideoFileCamera(config.path, config.width, config.height, config.fps)
+
+
+def register_camera_source(name: str, factory: str | CameraFactory) -> None:
+    CAMERA_SOURCES[name] = factory
+
+
+def open_camera(config: CameraConfig) -> CameraSource:
+    """Build (not start) the source named by ``config.source``."""
+    entry = CAMERA_SOURCES.get(config.source)
+    if entry is None:
+        import difflib
+
+        close = difflib.get_close_matches(config.source, list(CAMERA_SOURCES), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise CameraUnavailableError(f"unknown camera source {config.source!r}.{hint}")
+    if isinstance(entry, str):
+        module, _, attr = entry.partition(":")
+        entry = getattr(importlib.import_module(module), attr)
+    return entry(config)  # type: ignore[operator]

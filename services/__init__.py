@@ -1,0 +1,1 @@
+"""What the edge agent, the model server and the operator tools share."""

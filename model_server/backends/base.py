@@ -1,0 +1,82 @@
+"""The backend interface: a batch of (image, stage, instruction) in, one result per request out.
+
+A backend never raises for one bad request: it returns ``BackendResult(ok=False, …)`` (a format
+failure, counted and sent to the edge as such). It raises ``BackendError`` only when it cannot serve
+at all (weights missing, device lost). Backends are named in ``BACKENDS`` as ``module:Class`` and
+imported only when chosen, so the server without the VLA stack never imports torch.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from services.domain import Action, Box, Stage, Target
+
+
+class BackendError(RuntimeError):
+    """The backend cannot serve (not loaded, weights missing, device lost)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ModelInfo:
+    name: str
+    version: str
+    digest: str
+
+
+@dataclass(frozen=True, slots=True)
+class BackendRequest:
+    image: np.ndarray  # H×W×3 uint8 BGR, as decoded from the edge's JPEG
+    stage: Stage
+    instruction: str
+
+
+@dataclass(frozen=True, slots=True)
+class BackendResult:
+    ok: bool
+    target: Target | None = None
+    box: Box | None = None
+    action: Action | None = None
+    raw_output: str = ""
+    error: str = ""
+
+
+class Backend(ABC):
+    """A model that answers observations with decisions."""
+
+    name: str = "backend"
+
+    @property
+    @abstractmethod
+    def model(self) -> ModelInfo:
+        """Name, version and digest of what is loaded; named in every Decision."""
+
+    def load(self) -> None:  # noqa: B027 - optional hook
+        """Load weights; raises ``BackendError``."""
+
+    @abstractmethod
+    def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+        """One result per request, in order."""
+
+
+BACKENDS: dict[str, str] = {
+    "reference": "model_server.backends.reference:ReferenceBackend",
+}
+
+
+def create_backend(name: str, **kwargs: object) -> Backend:
+    """Instantiate the backend registered under ``name`` (imported lazily)."""
+    entry = BACKENDS.get(name)
+    if entry is None:
+        close = difflib.get_close_matches(name, list(BACKENDS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise BackendError(f"unknown backend {name!r} (known: {', '.join(sorted(BACKENDS))}).{hint}")
+    module, _, cls = entry.partition(":")
+    backend: Backend = getattr(importlib.import_module(module), cls)(**kwargs)
+    return backend

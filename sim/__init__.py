@@ -1,0 +1,1 @@
+"""The simulated phantom: renderer, simulated CiA 402 drives, camera source."""

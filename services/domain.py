@@ -74,6 +74,11 @@ class Stage(enum.StrEnum):
     def title(self) -> str:
         return _STAGE_TITLES[self]
 
+    @property
+    def instruction(self) -> str:
+        """The operator's standard instruction for the stage (sent when a StageCommand has none)."""
+        return _STAGE_INSTRUCTIONS[self]
+
     @classmethod
     def parse(cls, text: str) -> Stage:
         """Parse ``entry`` / ``lumen`` / ``calculus`` (or the long names); suggest on a typo."""
@@ -95,6 +100,11 @@ _STAGE_TARGETS = {
     Stage.ENTRY_NAVIGATION: Target.PAPILLA,
     Stage.LUMEN_TRAVERSAL: Target.LUMEN,
     Stage.CALCULUS_LOCALISATION: Target.CALCULUS,
+}
+_STAGE_INSTRUCTIONS = {
+    Stage.ENTRY_NAVIGATION: "Align the view with the duodenal papilla and advance to the papillary orifice.",
+    Stage.LUMEN_TRAVERSAL: "Advance along the bile duct lumen, keeping it centred, until the calculus is found.",
+    Stage.CALCULUS_LOCALISATION: "Centre the calculus in the view and stop close to it.",
 }
 _STAGE_TITLES = {
     Stage.ENTRY_NAVIGATION: "entry navigation",

@@ -1,7 +1,8 @@
+from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
@@ -314,3 +315,33 @@ class ExecutedDecision(_message.Message):
     stage: Stage
     sent_mono_ns: int
     def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., decision: _Optional[_Union[Decision, _Mapping]] = ..., requested_action: _Optional[_Union[Action, str]] = ..., executed_action: _Optional[_Union[Action, str]] = ..., reason: _Optional[_Union[FallbackReason, str]] = ..., requested: _Optional[_Union[JointState, _Mapping]] = ..., sent: _Optional[_Union[JointState, _Mapping]] = ..., clamped: _Optional[bool] = ..., mode: _Optional[_Union[Mode, str]] = ..., decision_latency_s: _Optional[float] = ..., stage: _Optional[_Union[Stage, str]] = ..., sent_mono_ns: _Optional[int] = ...) -> None: ...
+
+class TargetBox(_message.Message):
+    __slots__ = ("target", "bbox")
+    TARGET_FIELD_NUMBER: _ClassVar[int]
+    BBOX_FIELD_NUMBER: _ClassVar[int]
+    target: Target
+    bbox: BoundingBox
+    def __init__(self, target: _Optional[_Union[Target, str]] = ..., bbox: _Optional[_Union[BoundingBox, _Mapping]] = ...) -> None: ...
+
+class SimTruth(_message.Message):
+    __slots__ = ("cart_id", "seq", "wall_contact", "entry_reached", "calculus_discovered", "calculus_centred", "boxes", "joints", "depth_mm")
+    CART_ID_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
+    WALL_CONTACT_FIELD_NUMBER: _ClassVar[int]
+    ENTRY_REACHED_FIELD_NUMBER: _ClassVar[int]
+    CALCULUS_DISCOVERED_FIELD_NUMBER: _ClassVar[int]
+    CALCULUS_CENTRED_FIELD_NUMBER: _ClassVar[int]
+    BOXES_FIELD_NUMBER: _ClassVar[int]
+    JOINTS_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_MM_FIELD_NUMBER: _ClassVar[int]
+    cart_id: str
+    seq: int
+    wall_contact: bool
+    entry_reached: bool
+    calculus_discovered: bool
+    calculus_centred: bool
+    boxes: _containers.RepeatedCompositeFieldContainer[TargetBox]
+    joints: JointState
+    depth_mm: float
+    def __init__(self, cart_id: _Optional[str] = ..., seq: _Optional[int] = ..., wall_contact: _Optional[bool] = ..., entry_reached: _Optional[bool] = ..., calculus_discovered: _Optional[bool] = ..., calculus_centred: _Optional[bool] = ..., boxes: _Optional[_Iterable[_Union[TargetBox, _Mapping]]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., depth_mm: _Optional[float] = ...) -> None: ...

@@ -1,0 +1,39 @@
+# BiliVLA Deploy. `make demo` and `make test` work on a fresh machine: they create .venv and
+# install what the project needs (idempotent: the second run only checks a stamp).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed-dev
+
+.PHONY: setup demo test test-slow lint bench proto clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+setup: $(STAMP)
+
+## The closed loop on the simulated phantom: router, model server and edge agent on loopback.
+demo: setup
+	$(VENV)/bin/bilivla demo
+
+## The whole test suite (unit, integration on loopback Zenoh and virtual CAN, the demo itself).
+test: setup
+	$(PY) -m pytest -q
+
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy protos services edge_agent model_server sim bench
+
+## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
+bench: setup
+	$(PY) bench/loop_latency.py --out artifacts/bench/loop_latency.json
+
+## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
+proto: setup
+	$(PY) -m grpc_tools.protoc -I. --python_out=. --pyi_out=. protos/bilivla/v1/bilivla.proto
+
+clean:
+	rm -rf $(VENV) artifacts .pytest_cache .mypy_cache .ruff_cache *.egg-info

@@ -1,0 +1,279 @@
+"""The edge loop: observation → decision → supervisor → command, with side effects as subscribers.
+
+Three sources of events reach the supervisor, each on its own thread:
+
+* the step loop at ``step_hz``: newest frame → JPEG → request with the decision deadline → the
+  decision or the failure → supervisor → drives;
+* the camera thread at the camera rate: the local wall-contact detector, so contact reaches the
+  drives within one frame, whatever the model server is doing;
+* Zenoh subscribers for the operator's StageCommand and Control, and the drives' EMCY.
+
+``_act`` is the only place that turns an event into motion: it holds one lock around "supervisor
+decides" and "drives receive", so commands reach the bus in the order the supervisor produced them.
+Metrics, telemetry and the recorder subscribe to ``StepRecord``s; nothing of theirs is in the loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from edge_agent.camera import CameraSource, CameraStaleError, Frame
+from edge_agent.inference import InferenceClient, InferenceResult
+from edge_agent.motors import MotorBus, MotorError
+from edge_agent.records import EdgeSubscriber, StepRecord
+from edge_agent.supervisor import (
+    BeginStep,
+    CameraStale,
+    Command,
+    CommandKind,
+    Control,
+    DecisionArrived,
+    DriveFault,
+    Event,
+    RequestFailed,
+    StageChanged,
+    Supervisor,
+    WallContactChanged,
+)
+from edge_agent.telemetry import edge_state_message, executed_message
+from edge_agent.wall_contact import WallContactDetector
+from google.protobuf.message import DecodeError
+from protos import pb
+from services import keys
+from services.codec import encode_jpeg
+from services.config import EdgeConfig
+from services.domain import Joints
+from services.wire import PB_TO_CONTROL, PB_TO_STAGE, STAGE_TO_PB, joints_to_pb
+
+log = logging.getLogger(__name__)
+
+
+class EdgeAgent:
+    """The cart's control process. ``start()`` connects everything; ``close()`` stops it cleanly."""
+
+    def __init__(
+        self,
+        config: EdgeConfig,
+        session: zenoh.Session,
+        camera: CameraSource,
+        motors: MotorBus,
+        supervisor: Supervisor,
+        subscribers: list[EdgeSubscriber] | None = None,
+        wall_detector: Callable[[object], bool] | None = None,
+    ) -> None:
+        self.config = config
+        self.session = session
+        self.camera = camera
+        self.motors = motors
+        self.supervisor = supervisor
+        self.subscribers: list[EdgeSubscriber] = list(subscribers or [])
+        self.wall_detector = wall_detector if wall_detector is not None else (
+            WallContactDetector(config.wall_detector) if config.wall_detector.enabled else None
+        )
+        self._act_lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._wall_contact = False
+        self._instruction = ""
+        self._client: InferenceClient | None = None
+        self._decl: list[object] = []
+        self._state_pub: zenoh.Publisher | None = None
+        self._executed_pub: zenoh.Publisher | None = None
+        self._camera_pub: zenoh.Publisher | None = None
+        self.steps = 0
+        self.model: pb.ModelRef = pb.ModelRef()
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        cfg = self.config
+        self.motors.connect()
+        self.motors.enable()
+        self.motors.add_fault_listener(lambda message: self._act(DriveFault(message), "drive"))
+        self.camera.add_listener(self._on_frame)
+        self.camera.start()
+        self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s)
+        self._state_pub = self.session.declare_publisher(keys.state(cfg.cart_id))
+        self._executed_pub = self.session.declare_publisher(keys.executed(cfg.cart_id))
+        self._camera_pub = self.session.declare_publisher(
+            keys.camera(cfg.cart_id), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW
+        )
+        self._decl += [
+            self.session.declare_subscriber(keys.stage(cfg.cart_id), self._on_stage),
+            self.session.declare_subscriber(keys.control(cfg.cart_id), self._on_control),
+            self.session.liveliness().declare_token(keys.alive_cart(cfg.cart_id)),
+        ]
+        self._thread = threading.Thread(target=self._run, name="edge-loop", daemon=True)
+        self._thread.start()
+        log.info("edge %s up: pool %r, %.1f Hz, deadline %.0f ms", cfg.cart_id, cfg.pool, cfg.step_hz,
+                 cfg.decision_deadline_s * 1000)
+
+    def close(self) -> None:
+        """Stop the loop, hold the drives, release everything (the drives are left disabled)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        for decl in self._decl:
+            decl.undeclare()  # type: ignore[attr-defined]
+        self._decl.clear()
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        self.camera.stop()
+        self.motors.close()
+
+    # ---------------------------------------------------------------- events
+    def _act(self, event: Event, source: str, **record: object) -> Command | None:
+        """Supervisor decides and the drives receive, under one lock."""
+        with self._act_lock:
+            command = self.supervisor.handle(event)
+            sent = time.monotonic()
+            if command is not None:
+                self._execute(command)
+            state = self.supervisor.state
+        if command is not None:
+            step = StepRecord(source, state.epoch, state.last_seq, state.stage, command, sent, event=event,
+                              **record)  # type: ignore[arg-type]
+            self._notify(step)
+        self._publish_state()
+        return command
+
+    def _execute(self, command: Command) -> None:
+        try:
+            if command.kind is CommandKind.MOVE:
+                self.motors.send_setpoint(command.target)
+            elif command.kind is CommandKind.QUICK_STOP:
+                self.motors.quick_stop()
+            else:
+                self.motors.hold()
+        except MotorError as exc:
+            log.error("drives refused a command: %s", exc)
+            # Report it to the supervisor outside the lock holder's call chain: it latches a fault.
+            threading.Thread(target=self._act, args=(DriveFault(str(exc)), "drive"), daemon=True).start()
+
+    def _on_frame(self, frame: Frame) -> None:
+        if self.wall_detector is None:
+            return
+        contact = bool(self.wall_detector(frame.image))
+        if contact != self._wall_contact:
+            self._wall_contact = contact
+            self._act(WallContactChanged(contact), "wall_contact", frame=frame)
+
+    def _on_stage(self, sample: zenoh.Sample) -> None:
+        try:
+            message = pb.StageCommand.FromString(sample.payload.to_bytes())
+        except DecodeError:
+            log.warning("ignored a StageCommand that does not parse")
+            return
+        stage = PB_TO_STAGE.get(message.stage)
+        if stage is None:
+            log.warning("ignored a StageCommand without a known stage")
+            return
+        self._instruction = message.instruction or stage.instruction
+        log.info("stage %s from %s", stage.title, message.operator_id or "an operator")
+        self._act(StageChanged(stage), "operator")
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        try:
+            message = pb.Control.FromString(sample.payload.to_bytes())
+        except DecodeError:
+            log.warning("ignored a Control message that does not parse")
+            return
+        command = PB_TO_CONTROL.get(message.command)
+        if command is None:
+            log.warning("ignored a Control message without a known command")
+            return
+        log.info("control %s from %s", command.value, message.operator_id or "an operator")
+        self._act(Control(command), "operator")
+
+    # ---------------------------------------------------------------- the loop
+    def _run(self) -> None:
+        period = 1.0 / self.config.step_hz
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self._step()
+            except Exception:  # never let the loop die silently: hold and latch a fault
+                log.exception("edge step failed")
+                self._act(DriveFault("edge loop error: see the edge log"), "step")
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()
+
+    def _step(self) -> None:
+        with self._act_lock:
+            self.supervisor.handle(BeginStep())
+            state = self.supervisor.state
+        outstanding = state.outstanding
+        if outstanding is None:
+            self._publish_state()
+            return
+        epoch, seq = outstanding
+        try:
+            frame = self.camera.read_latest(self.config.camera.max_frame_age_s)
+        except CameraStaleError as exc:
+            log.error("camera stale: %s", exc)
+            self._act(CameraStale(), "step")
+            return
+        jpeg = encode_jpeg(frame.image, self.config.jpeg_quality)
+        stage = state.stage
+        assert stage is not None  # autonomy needs a stage
+        observation = pb.Observation(
+            cart_id=self.config.cart_id,
+            epoch=epoch,
+            seq=seq,
+            capture_mono_ns=int(frame.captured_mono * 1e9),
+            stage=STAGE_TO_PB[stage],
+            instruction=self._instruction or stage.instruction,
+            jpeg=jpeg,
+            width=frame.image.shape[1],
+            height=frame.image.shape[0],
+        )
+        observation.joints.CopyFrom(joints_to_pb(self._actual_joints()))
+        if self._camera_pub is not None:
+            self._camera_pub.put(jpeg, attachment=str(seq).encode())
+        assert self._client is not None
+        result = self._client.request(observation)
+        self.steps += 1
+        if result.decision is not None:
+            d = result.decision
+            self.model = d.message.model
+            event: Event = DecisionArrived(d.epoch, d.seq, d.target, d.box, d.action)
+        else:
+            assert result.failure is not None
+            event = RequestFailed(epoch, seq, result.failure)
+        self._act(event, "step", result=result, frame=frame, jpeg=jpeg)
+
+    # ---------------------------------------------------------------- telemetry
+    def _notify(self, record: StepRecord) -> None:
+        for subscriber in self.subscribers:
+            try:
+                subscriber.on_step(record)
+            except Exception:
+                log.exception("subscriber %s failed", type(subscriber).__name__)
+        if self._executed_pub is not None:
+            self._executed_pub.put(executed_message(self.config.cart_id, record).SerializeToString())
+
+    def _actual_joints(self) -> Joints:
+        try:
+            return self.motors.actual_joints()
+        except MotorError:
+            return Joints()
+
+    def edge_state(self) -> pb.EdgeState:
+        state = self.supervisor.state
+        return edge_state_message(self.config.cart_id, state, self._actual_joints(), self.steps, self.model,
+                                  bool(self._client is not None and self._client.liveness.alive))
+
+    def _publish_state(self) -> None:
+        if self._state_pub is not None:
+            self._state_pub.put(self.edge_state().SerializeToString())
+

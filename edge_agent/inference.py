@@ -1,0 +1,190 @@
+"""The edge's inference client: one Observation out on ``bilivla/infer/<pool>``, one valid Decision
+back by the deadline, or a failure with its reason. Never a wait.
+
+Hot-path rules (DESIGN §3, NOTES): the querier uses congestion control DROP, express and real-time
+priority, so the request never blocks behind congested traffic; a query that matches no queryable
+finalises at once with zero replies, which is ``NO_SERVER`` immediately; the deadline is kept on the
+edge's monotonic clock by this module (Zenoh's own query timeout is only the backstop), so the
+supervisor hears of a miss right when it happens. A reply that does not echo the outstanding
+(cart, epoch, seq), that does not parse, or that is not schema-valid is discarded and counted, and the
+client keeps waiting for the right one until the deadline.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import zenoh
+from google.protobuf.message import DecodeError
+
+from protos import pb
+from services import keys
+from services.domain import Action, Box, FallbackReason, Target
+from services.wire import PB_TO_ACTION, PB_TO_TARGET, box_from_pb
+
+_FINAL = object()  # the query finalised: no more replies will come
+
+# Failures that a reply echoing the outstanding (epoch, seq) reports about that request itself.
+_FINAL_FOR_REQUEST = frozenset(
+    {FallbackReason.FORMAT_FAILURE, FallbackReason.SERVER_ERROR, FallbackReason.DEADLINE_MISS, FallbackReason.MALFORMED}
+)
+
+
+@dataclass(frozen=True, slots=True)
+class ValidDecision:
+    """A schema-valid decision echoing the outstanding request."""
+
+    epoch: int
+    seq: int
+    target: Target
+    box: Box
+    action: Action
+    message: pb.Decision  # the decision as received, for the recorder and telemetry
+
+
+@dataclass(slots=True)
+class InferenceResult:
+    decision: ValidDecision | None
+    failure: FallbackReason | None
+    latency_s: float
+    discarded: Counter[FallbackReason] = field(default_factory=Counter)
+    detail: str = ""
+
+
+class ServerLiveness:
+    """Which model servers are alive, from their liveliness tokens (``bilivla/alive/server/*``)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self._alive: set[str] = set()
+        self._lock = threading.Lock()
+        self._subscriber = session.liveliness().declare_subscriber(keys.ALIVE_SERVERS, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        server = keys.last_segment(str(sample.key_expr))
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(server)
+            else:
+                self._alive.discard(server)
+
+    @property
+    def alive(self) -> frozenset[str]:
+        with self._lock:
+            return frozenset(self._alive)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+def validate_decision(message: pb.Decision, cart_id: str, epoch: int, seq: int) -> tuple[ValidDecision | None, FallbackReason | None, str]:
+    """Check a decoded Decision against the outstanding request and the output schema."""
+    if message.cart_id != cart_id or message.epoch != epoch:
+        return None, FallbackReason.WRONG_EPOCH, f"reply for {message.cart_id}/{message.epoch}, expected {cart_id}/{epoch}"
+    if message.seq != seq:
+        return None, FallbackReason.STALE, f"reply for seq {message.seq}, expected {seq}"
+    if message.status == pb.DECISION_FORMAT_FAILURE:
+        return None, FallbackReason.FORMAT_FAILURE, message.error or "model output did not parse"
+    if message.status == pb.DECISION_DEADLINE_EXCEEDED:
+        return None, FallbackReason.DEADLINE_MISS, "server dropped the request: deadline passed"
+    if message.status != pb.DECISION_OK:
+        return None, FallbackReason.SERVER_ERROR, message.error or f"server status {message.status}"
+    action = PB_TO_ACTION.get(message.action)
+    target = PB_TO_TARGET.get(message.target)
+    box = box_from_pb(message.bbox)
+    if action is None or target is None or not message.HasField("bbox"):
+        return None, FallbackReason.MALFORMED, "decision lacks a known action, target or box"
+    if not all(math.isfinite(v) for v in (box.x, box.y, box.w, box.h)) or not box.is_valid():
+        return None, FallbackReason.MALFORMED, f"box {box} is not a normalised [x, y, w, h]"
+    if not message.model.name or not message.model.version:
+        return None, FallbackReason.MALFORMED, "decision does not name the model version that made it"
+    return ValidDecision(epoch, seq, target, box, action, message), None, ""
+
+
+class InferenceClient:
+    """Sends Observations to the pool and returns the first valid Decision by the deadline."""
+
+    def __init__(self, session: zenoh.Session, pool: str, cart_id: str, deadline_s: float) -> None:
+        self.cart_id = cart_id
+        self.deadline_s = deadline_s
+        self.liveness = ServerLiveness(session)
+        # Zenoh's timeout is a backstop a little past our own deadline, so the query always finalises.
+        self._querier = session.declare_querier(
+            keys.infer(pool),
+            target=zenoh.QueryTarget.BEST_MATCHING,
+            # Every reply as it arrives: consolidation would hold replies back until the query ends
+            # and merge duplicates, hiding exactly what the client must see and count.
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=deadline_s + 0.5,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+
+    def request(self, observation: pb.Observation) -> InferenceResult:
+        """Blocks at most ``deadline_s``. Never raises for a failed request: the result says why."""
+        start = time.monotonic()
+        deadline = start + self.deadline_s
+        if not self.liveness.alive:
+            return InferenceResult(None, FallbackReason.NO_SERVER, 0.0, detail="no model server is alive")
+        observation.deadline_s = self.deadline_s
+        replies: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._querier.get(
+            zenoh.handlers.Callback(replies.put, lambda: replies.put(_FINAL)),
+            payload=observation.SerializeToString(),
+        )
+        discarded: Counter[FallbackReason] = Counter()
+        details: list[str] = []
+        count = 0
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
+            try:
+                item = replies.get(timeout=remaining)
+            except queue.Empty:
+                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
+            if item is _FINAL:
+                reason = FallbackReason.NO_SERVER if count == 0 else FallbackReason.DEADLINE_MISS
+                if count == 0:
+                    details.append("no queryable matched the pool")
+                return self._failed(reason, start, discarded, details)
+            count += 1
+            reply: zenoh.Reply = item  # type: ignore[assignment]
+            if reply.ok is None:
+                err = reply.err
+                text = err.payload.to_string() if err is not None else "error reply"
+                reason = FallbackReason.DEADLINE_MISS if "timeout" in text.lower() else FallbackReason.SERVER_ERROR
+                discarded[reason] += 1
+                details.append(text)
+                continue
+            try:
+                message = pb.Decision.FromString(reply.ok.payload.to_bytes())
+            except DecodeError:
+                discarded[FallbackReason.MALFORMED] += 1
+                details.append("reply is not a Decision")
+                continue
+            valid, reason, detail = validate_decision(message, self.cart_id, observation.epoch, observation.seq)
+            if valid is not None:
+                return InferenceResult(valid, None, time.monotonic() - start, discarded)
+            assert reason is not None
+            discarded[reason] += 1
+            details.append(detail)
+            if reason in _FINAL_FOR_REQUEST:
+                # The server answered this very request and said it has no decision: do not wait.
+                return self._failed(reason, start, discarded, details)
+
+    @staticmethod
+    def _failed(reason: FallbackReason, start: float, discarded: Counter[FallbackReason], details: list[str]) -> InferenceResult:
+        # A bogus reply is the more telling cause than the deadline it made us miss.
+        worst = next((r for r in (FallbackReason.MALFORMED, FallbackReason.WRONG_EPOCH, FallbackReason.STALE,
+                                  FallbackReason.FORMAT_FAILURE, FallbackReason.SERVER_ERROR) if discarded[r]), reason)
+        return InferenceResult(None, worst, time.monotonic() - start, discarded, "; ".join(details[-3:]))
+
+    def close(self) -> None:
+        self._querier.undeclare()
+        self.liveness.close()

@@ -1,0 +1,82 @@
+"""Edge → all telemetry: EdgeState and ExecutedDecision messages, and the metrics subscriber."""
+
+from __future__ import annotations
+
+import time
+
+from edge_agent.records import StepRecord
+from edge_agent.supervisor import CommandKind, SupervisorState
+from protos import pb
+from services.domain import Joints
+from services.metrics import MODE_VALUES, EdgeMetrics
+from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
+
+
+def edge_state_message(cart_id: str, state: SupervisorState, actual: Joints, steps: int, model: pb.ModelRef,
+                       server_alive: bool) -> pb.EdgeState:
+    return pb.EdgeState(
+        cart_id=cart_id,
+        mode=MODE_TO_PB[state.mode],  # type: ignore[arg-type]
+        stage=STAGE_TO_PB[state.stage] if state.stage is not None else pb.STAGE_UNSPECIFIED,  # type: ignore[arg-type]
+        joints=joints_to_pb(state.setpoint),
+        joints_actual=joints_to_pb(actual),
+        last_fallback=reason_to_pb(state.last_reason),  # type: ignore[arg-type]
+        fallback_steps=state.fallback_steps,
+        fault=state.fault,
+        server_alive=server_alive,
+        model=model,
+        epoch=state.epoch,
+        seq=state.last_seq,
+        state_mono_ns=time.monotonic_ns(),
+        steps=steps,
+    )
+
+
+def executed_message(cart_id: str, record: StepRecord) -> pb.ExecutedDecision:
+    command = record.command
+    message = pb.ExecutedDecision(
+        cart_id=cart_id,
+        epoch=record.epoch,
+        seq=record.seq,
+        executed_action=action_to_pb(command.action if command.kind is CommandKind.MOVE else None),  # type: ignore[arg-type]
+        reason=reason_to_pb(command.reason),  # type: ignore[arg-type]
+        requested=joints_to_pb(command.requested),
+        sent=joints_to_pb(command.target),
+        clamped=command.clamped,
+        mode=MODE_TO_PB[command.mode],  # type: ignore[arg-type]
+        stage=STAGE_TO_PB[record.stage] if record.stage is not None else pb.STAGE_UNSPECIFIED,  # type: ignore[arg-type]
+        sent_mono_ns=int(record.sent_mono * 1e9),
+    )
+    result = record.result
+    if result is not None:
+        message.decision_latency_s = result.latency_s
+        if result.decision is not None:
+            message.decision.CopyFrom(result.decision.message)
+            message.requested_action = action_to_pb(result.decision.action)  # type: ignore[assignment]
+    return message
+
+
+class MetricsSubscriber:
+    """Updates the edge's Prometheus metrics from every executed command."""
+
+    def __init__(self, metrics: EdgeMetrics) -> None:
+        self.metrics = metrics
+
+    def on_step(self, record: StepRecord) -> None:
+        m = self.metrics
+        command = record.command
+        m.mode.set(MODE_VALUES[command.mode])
+        if command.reason is not None:
+            m.fallbacks.labels(reason=command.reason.value).inc()
+        if command.kind is CommandKind.MOVE and command.action is not None:
+            m.actions.labels(action=command.action.value).inc()
+        if command.clamped:
+            m.clamped.inc()
+        result = record.result
+        if result is not None:
+            m.steps.inc()
+            m.decision_latency.observe(result.latency_s)
+            for reason, count in result.discarded.items():
+                m.discarded_replies.labels(reason=reason.value).inc(count)
+        if record.frame is not None:
+            m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))

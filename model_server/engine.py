@@ -1,0 +1,178 @@
+"""The engine: one request queue that every front end feeds, micro-batched across carts.
+
+A worker thread takes the oldest request, gathers what else arrives within ``batch_window_s`` (up to
+``max_batch_size``), answers at once every request whose deadline has already passed
+(``DECISION_DEADLINE_EXCEEDED``, no compute spent), decodes the rest, runs the backend on the batch and
+answers each with a Decision that names the model and carries the server's own timings.
+
+Deadlines are kept on this host's monotonic clock: a request's deadline is its receipt time plus the
+``deadline_s`` budget the edge put in the Observation, so no clock is compared across hosts.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from protos import pb
+from services.codec import CodecError, decode_jpeg
+from services.domain import Stage
+from services.metrics import ServerMetrics
+from services.wire import PB_TO_STAGE, TARGET_TO_PB, action_to_pb, box_to_pb
+
+from model_server.backends.base import Backend, BackendRequest, BackendResult
+
+log = logging.getLogger(__name__)
+
+ReplyFn = Callable[[pb.Decision], None]
+
+
+@dataclass(slots=True)
+class _Pending:
+    observation: pb.Observation
+    reply: ReplyFn
+    received: float
+    deadline: float
+
+
+class Engine:
+    def __init__(
+        self,
+        backend: Backend,
+        server_id: str,
+        metrics: ServerMetrics,
+        max_batch_size: int = 8,
+        batch_window_s: float = 0.002,
+    ) -> None:
+        self.backend = backend
+        self.server_id = server_id
+        self.metrics = metrics
+        self.max_batch_size = max_batch_size
+        self.batch_window_s = batch_window_s
+        self._queue: queue.SimpleQueue[_Pending | None] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        model = backend.model
+        metrics.model_info.info({"name": model.name, "version": model.version, "digest": model.digest})
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="engine", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join(timeout=5.0)
+            self._thread = None
+
+    def submit(self, observation: pb.Observation, reply: ReplyFn) -> None:
+        """Queue one request; ``reply`` is called exactly once, from the engine thread."""
+        now = time.monotonic()
+        budget = observation.deadline_s if observation.deadline_s > 0 else 1.0
+        self._queue.put(_Pending(observation, reply, now, now + budget))
+
+    def _run(self) -> None:
+        while True:
+            first = self._queue.get()
+            if first is None:
+                return
+            batch = [first]
+            window_end = time.monotonic() + self.batch_window_s
+            while len(batch) < self.max_batch_size:
+                remaining = window_end - time.monotonic()
+                try:
+                    item = self._queue.get(timeout=max(0.0, remaining)) if remaining > 0 else self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    self._serve(batch)
+                    return
+                batch.append(item)
+            self._serve(batch)
+
+    def _serve(self, batch: list[_Pending]) -> None:
+        start = time.monotonic()
+        live: list[tuple[_Pending, BackendRequest]] = []
+        for item in batch:
+            if start >= item.deadline:
+                self._answer(item, pb.DECISION_DEADLINE_EXCEEDED, "deadline passed before inference", "deadline_exceeded")
+                continue
+            stage = PB_TO_STAGE.get(item.observation.stage)
+            if stage is None:
+                self._answer(item, pb.DECISION_SERVER_ERROR, "observation has no known stage", "bad_request")
+                continue
+            try:
+                image = decode_jpeg(item.observation.jpeg)
+            except CodecError as exc:
+                self._answer(item, pb.DECISION_SERVER_ERROR, str(exc), "bad_request")
+                continue
+            live.append((item, BackendRequest(image, Stage(stage), item.observation.instruction)))
+        if not live:
+            return
+        preprocessed = time.monotonic()
+        try:
+            results = self.backend.infer_batch([request for _, request in live])
+        except Exception as exc:  # the backend cannot serve: every request gets an explicit error
+            log.exception("backend %s failed on a batch of %d", self.backend.name, len(live))
+            for item, _ in live:
+                self._answer(item, pb.DECISION_SERVER_ERROR, f"backend error: {exc}", "error")
+            return
+        done = time.monotonic()
+        self.metrics.inference_time.observe(done - preprocessed)
+        self.metrics.batch_size.observe(len(live))
+        for (item, _), result in zip(live, results, strict=True):
+            timings = pb.ServerTimings(
+                server_id=self.server_id,
+                queue_s=start - item.received,
+                preprocess_s=preprocessed - start,
+                inference_s=done - preprocessed,
+                batch_size=len(live),
+            )
+            self._answer_result(item, result, timings)
+
+    def _decision(self, item: _Pending) -> pb.Decision:
+        model = self.backend.model
+        obs = item.observation
+        return pb.Decision(
+            cart_id=obs.cart_id,
+            epoch=obs.epoch,
+            seq=obs.seq,
+            model=pb.ModelRef(name=model.name, version=model.version, digest=model.digest),
+        )
+
+    def _answer(self, item: _Pending, status: int, error: str, outcome: str) -> None:
+        decision = self._decision(item)
+        decision.status = status  # type: ignore[assignment]
+        decision.error = error
+        decision.timings.server_id = self.server_id
+        self._send(item, decision, outcome)
+
+    def _answer_result(self, item: _Pending, result: BackendResult, timings: pb.ServerTimings) -> None:
+        decision = self._decision(item)
+        decision.raw_output = result.raw_output
+        if result.ok and result.target is not None and result.box is not None and result.action is not None:
+            decision.status = pb.DECISION_OK
+            decision.target = TARGET_TO_PB[result.target]  # type: ignore[assignment]
+            decision.bbox.CopyFrom(box_to_pb(result.box))
+            decision.action = action_to_pb(result.action)  # type: ignore[assignment]
+            outcome = "ok"
+        else:
+            decision.status = pb.DECISION_FORMAT_FAILURE
+            decision.error = result.error or "model output did not parse under the decision schema"
+            outcome = "format_failure"
+        timings.total_s = time.monotonic() - item.received
+        decision.timings.CopyFrom(timings)
+        self._send(item, decision, outcome)
+
+    def _send(self, item: _Pending, decision: pb.Decision, outcome: str) -> None:
+        self.metrics.requests.labels(outcome=outcome).inc()
+        self.metrics.request_duration.observe(time.monotonic() - item.received)
+        if decision.timings.queue_s:
+            self.metrics.queue_time.observe(decision.timings.queue_s)
+        try:
+            item.reply(decision)
+        except Exception:  # a front end that cannot deliver must not stop the engine
+            log.exception("could not deliver the decision for %s/%d", decision.cart_id, decision.seq)

@@ -1,0 +1,85 @@
+"""The Zenoh key space of DESIGN §3, in one place: nothing else builds key strings.
+
+    bilivla/infer/<pool>                 edge → servers   queryable (Observation → Decision)
+    bilivla/cart/<cart>/camera           edge → viewers   JPEG preview, dropped when congested
+    bilivla/cart/<cart>/stage            operator → edge  StageCommand, reliable
+    bilivla/cart/<cart>/control          operator → edge  Control, reliable
+    bilivla/cart/<cart>/state            edge → all       EdgeState
+    bilivla/cart/<cart>/executed         edge → all       ExecutedDecision
+    bilivla/server/<id>/admin/**         operator → server model commands
+    bilivla/alive/cart/<id>              liveliness token of a cart
+    bilivla/alive/server/<id>            liveliness token of a server
+    bilivla/sim/<cart>/truth             simulator → demo / evaluation: the phantom's ground truth
+"""
+
+from __future__ import annotations
+
+import re
+
+ROOT = "bilivla"
+
+_ID = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+def _check(kind: str, value: str) -> str:
+    if not _ID.match(value):
+        raise ValueError(
+            f"{kind} id {value!r} may only contain letters, digits, '-', '_' and '.' "
+            "(no '/', '*', '$' or spaces: it becomes part of a Zenoh key)"
+        )
+    return value
+
+
+def infer(pool: str) -> str:
+    return f"{ROOT}/infer/{_check('pool', pool)}"
+
+
+def cart(cart_id: str, topic: str) -> str:
+    if topic not in ("camera", "stage", "control", "state", "executed"):
+        raise ValueError(f"unknown cart topic {topic!r}")
+    return f"{ROOT}/cart/{_check('cart', cart_id)}/{topic}"
+
+
+def camera(cart_id: str) -> str:
+    return cart(cart_id, "camera")
+
+
+def stage(cart_id: str) -> str:
+    return cart(cart_id, "stage")
+
+
+def control(cart_id: str) -> str:
+    return cart(cart_id, "control")
+
+
+def state(cart_id: str) -> str:
+    return cart(cart_id, "state")
+
+
+def executed(cart_id: str) -> str:
+    return cart(cart_id, "executed")
+
+
+def server_admin(server_id: str) -> str:
+    return f"{ROOT}/server/{_check('server', server_id)}/admin/**"
+
+
+def alive_cart(cart_id: str) -> str:
+    return f"{ROOT}/alive/cart/{_check('cart', cart_id)}"
+
+
+def alive_server(server_id: str) -> str:
+    return f"{ROOT}/alive/server/{_check('server', server_id)}"
+
+
+def sim_truth(cart_id: str) -> str:
+    return f"{ROOT}/sim/{_check('cart', cart_id)}/truth"
+
+
+ALIVE_SERVERS = f"{ROOT}/alive/server/*"
+ALIVE_CARTS = f"{ROOT}/alive/cart/*"
+
+
+def last_segment(key: str) -> str:
+    """The id at the end of a liveliness key (``bilivla/alive/server/gpu-1`` → ``gpu-1``)."""
+    return str(key).rsplit("/", 1)[-1]

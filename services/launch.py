@@ -1,0 +1,140 @@
+"""Composition of the edge process: real or simulated cart, wired to the same edge agent.
+
+The edge agent cannot tell a simulated cart from a real one: with ``sim_seed`` the simulated CiA 402
+drives sit on python-can's ``virtual`` bus exactly where real drives would sit on ``socketcan``, and
+the phantom is rendered from the positions those drives report. The phantom's ground truth goes out
+on the simulator's own key for the demo and the evaluation, never into the edge agent.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+from prometheus_client import CollectorRegistry
+
+from edge_agent.agent import EdgeAgent
+from edge_agent.camera import CameraError, open_camera
+from edge_agent.motors import CanopenMotorBus, MotorError
+from edge_agent.records import EdgeSubscriber, StepRecord
+from edge_agent.supervisor import Supervisor
+from edge_agent.telemetry import MetricsSubscriber
+from protos import pb
+from services import keys
+from services.config import EdgeConfig
+from services.metrics import EdgeMetrics, serve_metrics
+from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
+from services.zenoh_session import ZenohConnectError, open_session
+
+log = logging.getLogger(__name__)
+
+
+class EdgeStartError(RuntimeError):
+    """The edge could not start: the message says which part and what to check."""
+
+
+@dataclass
+class EdgeProcess:
+    agent: EdgeAgent
+    registry: CollectorRegistry
+    closers: list[Any] = field(default_factory=list)
+    sim_cart: Any = None
+    sim_camera: Any = None
+
+    def close(self) -> None:
+        self.agent.close()
+        for closer in reversed(self.closers):
+            try:
+                closer()
+            except Exception:
+                log.exception("while closing")
+
+
+class SimTruthPublisher:
+    """Publishes the phantom's ground truth after every model step (simulator only)."""
+
+    def __init__(self, session: zenoh.Session, cart_id: str, camera: Any) -> None:
+        self.cart_id = cart_id
+        self.camera = camera
+        self._pub = session.declare_publisher(keys.sim_truth(cart_id))
+
+    def on_step(self, record: StepRecord) -> None:
+        truth = self.camera.truth
+        if truth is None:
+            return
+        message = pb.SimTruth(
+            cart_id=self.cart_id,
+            seq=record.seq,
+            wall_contact=truth.wall_contact,
+            entry_reached=truth.entry_reached,
+            calculus_discovered=truth.calculus_discovered,
+            calculus_centred=truth.calculus_centred,
+            depth_mm=float(getattr(truth, "depth_mm", 0.0)),
+        )
+        for target, box in truth.boxes.items():
+            if box is not None:
+                message.boxes.add(target=TARGET_TO_PB[target], bbox=box_to_pb(box))
+        message.joints.CopyFrom(joints_to_pb(self.camera.pose()))
+        self._pub.put(message.SerializeToString())
+
+
+def build_edge(config: EdgeConfig, session: zenoh.Session, sim_seed: int | None = None,
+               registry: CollectorRegistry | None = None,
+               subscribers: list[EdgeSubscriber] | None = None) -> EdgeProcess:
+    """Build (not start) the edge agent; with ``sim_seed`` on the simulated cart."""
+    registry = registry if registry is not None else CollectorRegistry()
+    metrics = EdgeMetrics(registry, config.decision_deadline_s)
+    closers: list[Any] = []
+    sim_cart = sim_camera = None
+    subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
+    if sim_seed is not None:
+        from sim.camera import SimCamera
+        from sim.drives import SimulatedCart
+        from sim.phantom import Phantom
+
+        if config.can.interface != "virtual":
+            raise EdgeStartError("the simulated cart needs can.interface = 'virtual'")
+        sim_cart = SimulatedCart(config.can)
+        sim_cart.start()
+        closers.append(sim_cart.stop)
+        phantom = Phantom(sim_seed)
+        sim_camera = SimCamera.for_cart(phantom, sim_cart, config.camera, seed=sim_seed)
+        camera = sim_camera
+        subs.append(SimTruthPublisher(session, config.cart_id, sim_camera))
+    else:
+        try:
+            camera = open_camera(config.camera)
+        except CameraError as exc:
+            raise EdgeStartError(str(exc)) from exc
+    motors = CanopenMotorBus(config.can)
+    supervisor = Supervisor.from_config(config)
+    agent = EdgeAgent(config, session, camera, motors, supervisor, subs)
+    return EdgeProcess(agent, registry, closers, sim_cart, sim_camera)
+
+
+def run_edge(config: EdgeConfig, stop: threading.Event, sim_seed: int | None = None) -> None:
+    """Run the edge until ``stop`` is set. Raises ``EdgeStartError`` naming what failed."""
+    try:
+        session = open_session(config.zenoh)
+    except ZenohConnectError as exc:
+        raise EdgeStartError(str(exc)) from exc
+    process: EdgeProcess | None = None
+    http = None
+    try:
+        process = build_edge(config, session, sim_seed)
+        try:
+            process.agent.start()
+        except (MotorError, CameraError) as exc:
+            raise EdgeStartError(str(exc)) from exc
+        if config.metrics_port:
+            http, _ = serve_metrics(process.registry, config.metrics_host, config.metrics_port)
+        stop.wait()
+    finally:
+        if http is not None:
+            http.shutdown()
+        if process is not None:
+            process.close()
+        session.close()

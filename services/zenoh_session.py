@@ -1,0 +1,69 @@
+"""Opening Zenoh sessions from our config: peer, client or router mode, explicit endpoints, scouting
+off unless asked for, TLS ready for the deployment.
+
+Sessions must be closed explicitly (Zenoh's callbacks run in non-daemon threads, so a process that
+never closes hangs at exit) and never opened before a ``fork()``: processes are started with
+``spawn``. ``open_session`` translates Zenoh's errors into ``ZenohConnectError`` naming the endpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import zenoh
+
+from services.config import ZenohConfig
+
+log = logging.getLogger(__name__)
+
+
+class ZenohConnectError(ConnectionError):
+    """A session could not be opened (client mode with no router answering, a bad endpoint …)."""
+
+
+def build_config(config: ZenohConfig) -> zenoh.Config:
+    """A ``zenoh.Config`` from our settings (values are JSON5 strings, hence ``json.dumps``)."""
+    zc = zenoh.Config()
+
+    def put(key: str, value: object) -> None:
+        zc.insert_json5(key, json.dumps(value))
+
+    put("mode", config.mode)
+    put("connect/endpoints", list(config.connect))
+    put("listen/endpoints", list(config.listen))
+    put("scouting/multicast/enabled", config.scouting)
+    put("scouting/gossip/enabled", config.scouting or config.mode != "client")
+    tls = config.tls
+    if tls.root_ca_certificate:
+        put("transport/link/tls/root_ca_certificate", tls.root_ca_certificate)
+        put("transport/link/tls/enable_mtls", tls.enable_mtls)
+    if tls.certificate and tls.private_key:
+        put("transport/link/tls/listen_certificate", tls.certificate)
+        put("transport/link/tls/listen_private_key", tls.private_key)
+        put("transport/link/tls/connect_certificate", tls.certificate)
+        put("transport/link/tls/connect_private_key", tls.private_key)
+    return zc
+
+
+def open_session(config: ZenohConfig) -> zenoh.Session:
+    """Open a session. Raises ``ZenohConnectError`` with the endpoints it tried."""
+    try:
+        return zenoh.open(build_config(config))
+    except zenoh.ZError as exc:
+        where = ", ".join(config.connect or config.listen) or "(no endpoints)"
+        hint = " Is the router running (bilivla router)?" if config.mode == "client" else ""
+        raise ZenohConnectError(f"cannot open a Zenoh {config.mode} session on {where}: {exc}.{hint}") from exc
+
+
+def loopback_endpoint(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def client_config(router_port: int) -> ZenohConfig:
+    """Client mode against a router on loopback (what the demo and the tests use)."""
+    return ZenohConfig(mode="client", connect=[loopback_endpoint(router_port)])
+
+
+def router_config(port: int) -> ZenohConfig:
+    return ZenohConfig(mode="router", listen=[loopback_endpoint(port)])

@@ -39,8 +39,9 @@ class ZenohFrontend:
 
         def reply(decision: pb.Decision) -> None:
             try:
+                # A reply inherits the query's priority; it must never block on congestion.
                 query.reply(key, decision.SerializeToString(), congestion_control=zenoh.CongestionControl.DROP,
-                            priority=zenoh.Priority.REAL_TIME, express=True)
+                            express=True)
             finally:
                 query.drop()
 

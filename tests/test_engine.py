@@ -1,0 +1,150 @@
+"""The engine and its Zenoh front end, with a scripted backend (a real fake, not a mock)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+from prometheus_client import CollectorRegistry
+
+from edge_agent.inference import InferenceClient
+from model_server.backends.base import Backend, BackendRequest, BackendResult, ModelInfo
+from model_server.engine import Engine
+from model_server.zenoh_frontend import ZenohFrontend
+from protos import pb
+from services.codec import encode_jpeg
+from services.domain import Action, Box, FallbackReason, Target
+from services.metrics import ServerMetrics
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class ScriptedBackend(Backend):
+    name = "scripted"
+
+    def __init__(self, delay_s: float = 0.0, fail_every: int = 0) -> None:
+        self.delay_s = delay_s
+        self.fail_every = fail_every
+        self.batches: list[int] = []
+        self.calls = 0
+
+    @property
+    def model(self) -> ModelInfo:
+        return ModelInfo("scripted", "3", "c0ffee")
+
+    def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+        self.batches.append(len(requests))
+        time.sleep(self.delay_s)
+        out = []
+        for request in requests:
+            self.calls += 1
+            if self.fail_every and self.calls % self.fail_every == 0:
+                out.append(BackendResult(ok=False, raw_output="{garbage", error="unterminated object"))
+            else:
+                assert request.image.shape == (48, 64, 3)
+                out.append(BackendResult(ok=True, target=Target.LUMEN, box=Box(0.1, 0.2, 0.3, 0.4),
+                                         action=Action.RIGHT_DOWN, raw_output="{}"))
+        return out
+
+
+def _observation(seq: int, deadline_s: float = 0.5) -> pb.Observation:
+    jpeg = encode_jpeg(np.full((48, 64, 3), 120, np.uint8))
+    return pb.Observation(cart_id="cart-1", epoch=1, seq=seq, stage=pb.STAGE_LUMEN_TRAVERSAL, jpeg=jpeg,
+                          width=64, height=48, deadline_s=deadline_s)
+
+
+def _engine(backend: Backend, registry: CollectorRegistry, **kwargs: object) -> Engine:
+    engine = Engine(backend, "gpu-1", ServerMetrics(registry), **kwargs)  # type: ignore[arg-type]
+    engine.start()
+    return engine
+
+
+def test_engine_answers_and_names_the_model() -> None:
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(), registry)
+    got: list[pb.Decision] = []
+    done = threading.Event()
+    engine.submit(_observation(4), lambda d: (got.append(d), done.set()))
+    assert done.wait(5)
+    decision = got[0]
+    assert decision.status == pb.DECISION_OK
+    assert (decision.cart_id, decision.epoch, decision.seq) == ("cart-1", 1, 4)
+    assert decision.action == pb.ACTION_RIGHT_DOWN and decision.target == pb.TARGET_LUMEN
+    assert (decision.model.name, decision.model.version, decision.model.digest) == ("scripted", "3", "c0ffee")
+    assert decision.timings.server_id == "gpu-1" and decision.timings.total_s > 0
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "ok"}) == 1
+    assert registry.get_sample_value("bilivla_server_model_info", {"name": "scripted", "version": "3",
+                                                                   "digest": "c0ffee"}) == 1
+    engine.stop()
+
+
+def test_engine_batches_across_carts_and_drops_expired() -> None:
+    registry = CollectorRegistry()
+    backend = ScriptedBackend(delay_s=0.1)
+    engine = _engine(backend, registry, max_batch_size=8, batch_window_s=0.01)
+    got: dict[int, pb.Decision] = {}
+    lock = threading.Lock()
+
+    def reply(d: pb.Decision) -> None:
+        with lock:
+            got[d.seq] = d
+
+    engine.submit(_observation(0), reply)  # occupies the backend for 100 ms
+    time.sleep(0.02)
+    for seq in range(1, 6):
+        engine.submit(_observation(seq), reply)
+    engine.submit(_observation(99, deadline_s=0.03), reply)  # expires while the first batch runs
+    end = time.monotonic() + 5
+    while len(got) < 7 and time.monotonic() < end:
+        time.sleep(0.01)
+    assert len(got) == 7
+    assert got[99].status == pb.DECISION_DEADLINE_EXCEEDED
+    assert all(got[s].status == pb.DECISION_OK for s in range(6))
+    assert max(backend.batches) >= 5, f"requests were not batched: {backend.batches}"
+    assert backend.calls == 6, "no compute may be spent on an expired request"
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "deadline_exceeded"}) == 1
+    engine.stop()
+
+
+def test_format_failure_and_bad_jpeg_are_explicit() -> None:
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(fail_every=1), registry)
+    got: list[pb.Decision] = []
+    engine.submit(_observation(1), got.append)
+    bad = _observation(2)
+    bad.jpeg = b"not a jpeg"
+    engine.submit(bad, got.append)
+    end = time.monotonic() + 5
+    while len(got) < 2 and time.monotonic() < end:
+        time.sleep(0.01)
+    by_seq = {d.seq: d for d in got}
+    assert by_seq[1].status == pb.DECISION_FORMAT_FAILURE and by_seq[1].raw_output == "{garbage"
+    assert by_seq[2].status == pb.DECISION_SERVER_ERROR and "JPEG" in by_seq[2].error
+    engine.stop()
+
+
+def test_over_zenoh_end_to_end(zsession) -> None:  # type: ignore[no-untyped-def]
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(), registry)
+    frontend = ZenohFrontend(zsession(), engine, "default", "gpu-1")
+    client = InferenceClient(zsession(), "default", "cart-1", 0.2)
+    end = time.monotonic() + 5
+    while not client.liveness.alive and time.monotonic() < end:
+        time.sleep(0.01)
+    results = [client.request(_observation(seq)) for seq in range(1, 21)]
+    assert all(r.decision is not None for r in results), [r.failure for r in results]
+    assert results[-1].decision is not None and results[-1].decision.action is Action.RIGHT_DOWN
+    # A payload that is not an Observation gets an error reply, which the client counts as malformed.
+    session = zsession()
+    replies = list(session.get("bilivla/infer/default", payload=b"\x00\x01garbage", timeout=2))
+    assert len(replies) == 1 and replies[0].err is not None
+    frontend.close()
+    end = time.monotonic() + 5
+    while client.liveness.alive and time.monotonic() < end:
+        time.sleep(0.01)
+    assert client.request(_observation(30)).failure is FallbackReason.NO_SERVER
+    client.close()
+    engine.stop()

@@ -39,9 +39,8 @@ class ZenohFrontend:
 
         def reply(decision: pb.Decision) -> None:
             try:
-                # A reply inherits the query's priority; it must never block on congestion.
-                query.reply(key, decision.SerializeToString(), congestion_control=zenoh.CongestionControl.DROP,
-                            express=True)
+                # A reply inherits the query's priority and congestion control (DROP, set by the edge).
+                query.reply(key, decision.SerializeToString(), express=True)
             finally:
                 query.drop()
 

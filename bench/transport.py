@@ -1,0 +1,93 @@
+"""Request/reply transports measured side by side: our Zenoh querier vs websockets + msgpack
+(the transport openpi's policy server uses). Both carry the same 640×480 JPEG and a Decision-sized
+reply, both servers answer at once, both run on loopback in this process's threads.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import msgpack
+import zenoh
+from websockets.sync.client import connect as ws_connect
+from websockets.sync.server import serve as ws_serve
+
+from edge_agent.inference import InferenceClient
+from protos import pb
+from services import keys
+from services.processes import free_port
+from services.zenoh_session import client_config, open_session, router_config
+
+
+def time_calls(fn: Callable[[], object], count: int, warmup: int = 20) -> list[float]:
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(count):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+class ZenohPair:
+    """Router + server session (a queryable answering a canned Decision) + the edge's InferenceClient."""
+
+    def __init__(self, deadline_s: float = 0.25) -> None:
+        port = free_port()
+        self.router = open_session(router_config(port))
+        self.server = open_session(client_config(port))
+        self.edge = open_session(client_config(port))
+        self.token = self.server.liveliness().declare_token(keys.alive_server("bench"))
+        self.queryable = self.server.declare_queryable(keys.infer("bench"), self._answer, complete=True)
+        self.client = InferenceClient(self.edge, "bench", "cart-1", deadline_s)
+        end = time.monotonic() + 5
+        while not self.client.liveness.alive and time.monotonic() < end:
+            time.sleep(0.01)
+
+    @staticmethod
+    def _answer(query: zenoh.Query) -> None:
+        obs = pb.Observation.FromString(query.payload.to_bytes())
+        reply = pb.Decision(cart_id=obs.cart_id, epoch=obs.epoch, seq=obs.seq, status=pb.DECISION_OK,
+                            target=pb.TARGET_PAPILLA, bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2),
+                            action=pb.ACTION_FORWARD, model=pb.ModelRef(name="bench", version="1", digest="0"))
+        query.reply(query.key_expr, reply.SerializeToString(), express=True)
+        query.drop()
+
+    def close(self) -> None:
+        self.client.close()
+        self.queryable.undeclare()
+        self.token.undeclare()
+        for s in (self.edge, self.server, self.router):
+            s.close()
+
+
+class WebsocketPair:
+    """A websockets server answering msgpack requests with a msgpack decision, and a client."""
+
+    def __init__(self) -> None:
+        port = free_port()
+        self.server = ws_serve(self._handler, "127.0.0.1", port, compression=None, max_size=None)
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+        self.ws = ws_connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None)
+
+    @staticmethod
+    def _handler(ws) -> None:  # type: ignore[no-untyped-def]
+        for message in ws:
+            req = msgpack.unpackb(message)
+            ws.send(msgpack.packb({"cart_id": req["cart_id"], "epoch": req["epoch"], "seq": req["seq"],
+                                   "target": "papilla", "bbox": [0.4, 0.4, 0.2, 0.2], "action": "forward",
+                                   "model": {"name": "bench", "version": "1", "digest": "0"}}))
+
+    def request(self, jpeg: bytes, seq: int) -> dict[str, object]:
+        self.ws.send(msgpack.packb({"cart_id": "cart-1", "epoch": 1, "seq": seq, "stage": "entry", "jpeg": jpeg,
+                                    "width": 640, "height": 480}))
+        reply: dict[str, object] = msgpack.unpackb(self.ws.recv())
+        return reply
+
+    def close(self) -> None:
+        self.ws.close()
+        self.server.shutdown()

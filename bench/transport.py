@@ -50,9 +50,16 @@ class ZenohPair:
     @staticmethod
     def _answer(query: zenoh.Query) -> None:
         obs = pb.Observation.FromString(query.payload.to_bytes())
-        reply = pb.Decision(cart_id=obs.cart_id, epoch=obs.epoch, seq=obs.seq, status=pb.DECISION_OK,
-                            target=pb.TARGET_PAPILLA, bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2),
-                            action=pb.ACTION_FORWARD, model=pb.ModelRef(name="bench", version="1", digest="0"))
+        reply = pb.Decision(
+            cart_id=obs.cart_id,
+            epoch=obs.epoch,
+            seq=obs.seq,
+            status=pb.DECISION_OK,
+            target=pb.TARGET_PAPILLA,
+            bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2),
+            action=pb.ACTION_FORWARD,
+            model=pb.ModelRef(name="bench", version="1", digest="0"),
+        )
         query.reply(query.key_expr, reply.SerializeToString(), express=True)
         query.drop()
 
@@ -78,13 +85,34 @@ class WebsocketPair:
     def _handler(ws) -> None:  # type: ignore[no-untyped-def]
         for message in ws:
             req = msgpack.unpackb(message)
-            ws.send(msgpack.packb({"cart_id": req["cart_id"], "epoch": req["epoch"], "seq": req["seq"],
-                                   "target": "papilla", "bbox": [0.4, 0.4, 0.2, 0.2], "action": "forward",
-                                   "model": {"name": "bench", "version": "1", "digest": "0"}}))
+            ws.send(
+                msgpack.packb(
+                    {
+                        "cart_id": req["cart_id"],
+                        "epoch": req["epoch"],
+                        "seq": req["seq"],
+                        "target": "papilla",
+                        "bbox": [0.4, 0.4, 0.2, 0.2],
+                        "action": "forward",
+                        "model": {"name": "bench", "version": "1", "digest": "0"},
+                    }
+                )
+            )
 
     def request(self, jpeg: bytes, seq: int) -> dict[str, object]:
-        self.ws.send(msgpack.packb({"cart_id": "cart-1", "epoch": 1, "seq": seq, "stage": "entry", "jpeg": jpeg,
-                                    "width": 640, "height": 480}))
+        self.ws.send(
+            msgpack.packb(
+                {
+                    "cart_id": "cart-1",
+                    "epoch": 1,
+                    "seq": seq,
+                    "stage": "entry",
+                    "jpeg": jpeg,
+                    "width": 640,
+                    "height": 480,
+                }
+            )
+        )
         reply: dict[str, object] = msgpack.unpackb(self.ws.recv())
         return reply
 

@@ -21,13 +21,13 @@ import time
 from collections.abc import Callable
 
 import zenoh
+from google.protobuf.message import DecodeError
 
 from edge_agent.camera import CameraSource, CameraStaleError, Frame
 from edge_agent.inference import InferenceClient, InferenceResult
 from edge_agent.motors import MotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord
 from edge_agent.supervisor import (
-    BeginStep,
     CameraStale,
     Command,
     CommandKind,
@@ -35,6 +35,7 @@ from edge_agent.supervisor import (
     DecisionArrived,
     DriveFault,
     Event,
+    PositionSynced,
     RequestFailed,
     StageChanged,
     Supervisor,
@@ -42,12 +43,11 @@ from edge_agent.supervisor import (
 )
 from edge_agent.telemetry import edge_state_message, executed_message
 from edge_agent.wall_contact import WallContactDetector
-from google.protobuf.message import DecodeError
 from protos import pb
 from services import keys
 from services.codec import encode_jpeg
 from services.config import EdgeConfig
-from services.domain import Joints
+from services.domain import Joints, Mode
 from services.wire import PB_TO_CONTROL, PB_TO_STAGE, STAGE_TO_PB, joints_to_pb
 
 log = logging.getLogger(__name__)
@@ -72,8 +72,10 @@ class EdgeAgent:
         self.motors = motors
         self.supervisor = supervisor
         self.subscribers: list[EdgeSubscriber] = list(subscribers or [])
-        self.wall_detector = wall_detector if wall_detector is not None else (
-            WallContactDetector(config.wall_detector) if config.wall_detector.enabled else None
+        self.wall_detector = (
+            wall_detector
+            if wall_detector is not None
+            else (WallContactDetector(config.wall_detector) if config.wall_detector.enabled else None)
         )
         self._act_lock = threading.Lock()
         self._stop = threading.Event()
@@ -93,7 +95,10 @@ class EdgeAgent:
         cfg = self.config
         self.motors.connect()
         self.motors.enable()
-        self.motors.add_fault_listener(lambda message: self._act(DriveFault(message), "drive"))
+        # The supervisor's set-point starts where the drives really are, so the first command is
+        # rate-limited from the true position (autonomy is refused until this is known).
+        self._act(PositionSynced(self.motors.actual_joints()), "drive")
+        self.motors.add_fault_listener(self._on_drive_fault)
         self.camera.add_listener(self._on_frame)
         self.camera.start()
         self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s)
@@ -109,8 +114,13 @@ class EdgeAgent:
         ]
         self._thread = threading.Thread(target=self._run, name="edge-loop", daemon=True)
         self._thread.start()
-        log.info("edge %s up: pool %r, %.1f Hz, deadline %.0f ms", cfg.cart_id, cfg.pool, cfg.step_hz,
-                 cfg.decision_deadline_s * 1000)
+        log.info(
+            "edge %s up: pool %r, %.1f Hz, deadline %.0f ms",
+            cfg.cart_id,
+            cfg.pool,
+            cfg.step_hz,
+            cfg.decision_deadline_s * 1000,
+        )
 
     def close(self) -> None:
         """Stop the loop, hold the drives, release everything (the drives are left disabled)."""
@@ -128,7 +138,14 @@ class EdgeAgent:
         self.motors.close()
 
     # ---------------------------------------------------------------- events
-    def _act(self, event: Event, source: str, **record: object) -> Command | None:
+    def _act(
+        self,
+        event: Event,
+        source: str,
+        result: InferenceResult | None = None,
+        frame: Frame | None = None,
+        jpeg: bytes | None = None,
+    ) -> Command | None:
         """Supervisor decides and the drives receive, under one lock."""
         with self._act_lock:
             command = self.supervisor.handle(event)
@@ -136,9 +153,14 @@ class EdgeAgent:
             if command is not None:
                 self._execute(command)
             state = self.supervisor.state
+            if state.mode is Mode.IDLE and not state.position_synced and not isinstance(event, PositionSynced):
+                # After a reset the drives may have been moved by hand: learn where they are.
+                self.supervisor.handle(PositionSynced(self._actual_joints()))
+                state = self.supervisor.state
         if command is not None:
-            step = StepRecord(source, state.epoch, state.last_seq, state.stage, command, sent, event=event,
-                              **record)  # type: ignore[arg-type]
+            step = StepRecord(
+                source, state.epoch, state.last_seq, state.stage, command, sent, event, result, frame, jpeg
+            )
             self._notify(step)
         self._publish_state()
         return command
@@ -155,6 +177,9 @@ class EdgeAgent:
             log.error("drives refused a command: %s", exc)
             # Report it to the supervisor outside the lock holder's call chain: it latches a fault.
             threading.Thread(target=self._act, args=(DriveFault(str(exc)), "drive"), daemon=True).start()
+
+    def _on_drive_fault(self, fault: Exception) -> None:
+        self._act(DriveFault(str(fault)), "drive")
 
     def _on_frame(self, frame: Frame) -> None:
         if self.wall_detector is None:
@@ -175,7 +200,7 @@ class EdgeAgent:
             log.warning("ignored a StageCommand without a known stage")
             return
         self._instruction = message.instruction or stage.instruction
-        log.info("stage %s from %s", stage.title, message.operator_id or "an operator")
+        log.info("stage %s from %s", stage.label, message.operator_id or "an operator")
         self._act(StageChanged(stage), "operator")
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -210,9 +235,8 @@ class EdgeAgent:
 
     def _step(self) -> None:
         with self._act_lock:
-            self.supervisor.handle(BeginStep())
+            outstanding = self.supervisor.begin_step()
             state = self.supervisor.state
-        outstanding = state.outstanding
         if outstanding is None:
             self._publish_state()
             return
@@ -270,10 +294,15 @@ class EdgeAgent:
 
     def edge_state(self) -> pb.EdgeState:
         state = self.supervisor.state
-        return edge_state_message(self.config.cart_id, state, self._actual_joints(), self.steps, self.model,
-                                  bool(self._client is not None and self._client.liveness.alive))
+        return edge_state_message(
+            self.config.cart_id,
+            state,
+            self._actual_joints(),
+            self.steps,
+            self.model,
+            bool(self._client is not None and self._client.liveness.alive),
+        )
 
     def _publish_state(self) -> None:
         if self._state_pub is not None:
             self._state_pub.put(self.edge_state().SerializeToString())
-

@@ -22,6 +22,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -139,7 +140,7 @@ class OpenCVCamera(CameraSource):
         super().__init__(fps)
         self.device = int(device) if isinstance(device, str) and device.isdigit() else device
         self.width, self.height = width, height
-        self._cap: object | None = None
+        self._cap: Any = None
 
     def _open(self) -> None:
         import cv2
@@ -154,7 +155,7 @@ class OpenCVCamera(CameraSource):
     def _grab(self) -> np.ndarray | None:
         import cv2
 
-        ok, image = self._cap.read()  # type: ignore[attr-defined]
+        ok, image = self._cap.read()
         if not ok:
             return None
         if image.shape[1] != self.width or image.shape[0] != self.height:
@@ -163,7 +164,7 @@ class OpenCVCamera(CameraSource):
 
     def _close(self) -> None:
         if self._cap is not None:
-            self._cap.release()  # type: ignore[attr-defined]
+            self._cap.release()
             self._cap = None
 
 
@@ -178,7 +179,7 @@ class VideoFileCamera(OpenCVCamera):
 
         image = super()._grab()
         if image is None:  # end of file: loop
-            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)  # type: ignore[attr-defined]
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
             image = super()._grab()
             if image is None:
                 raise CameraUnavailableError(f"video file {self.device!r} delivers no frames")
@@ -220,4 +221,4 @@ def open_camera(config: CameraConfig) -> CameraSource:
     if isinstance(entry, str):
         module, _, attr = entry.partition(":")
         entry = getattr(importlib.import_module(module), attr)
-    return entry(config)  # type: ignore[operator]
+    return entry(config)

@@ -81,10 +81,16 @@ class ServerLiveness:
         self._subscriber.undeclare()
 
 
-def validate_decision(message: pb.Decision, cart_id: str, epoch: int, seq: int) -> tuple[ValidDecision | None, FallbackReason | None, str]:
+def validate_decision(
+    message: pb.Decision, cart_id: str, epoch: int, seq: int
+) -> tuple[ValidDecision | None, FallbackReason | None, str]:
     """Check a decoded Decision against the outstanding request and the output schema."""
     if message.cart_id != cart_id or message.epoch != epoch:
-        return None, FallbackReason.WRONG_EPOCH, f"reply for {message.cart_id}/{message.epoch}, expected {cart_id}/{epoch}"
+        return (
+            None,
+            FallbackReason.WRONG_EPOCH,
+            f"reply for {message.cart_id}/{message.epoch}, expected {cart_id}/{epoch}",
+        )
     if message.seq != seq:
         return None, FallbackReason.STALE, f"reply for seq {message.seq}, expected {seq}"
     if message.status == pb.DECISION_FORMAT_FAILURE:
@@ -168,21 +174,35 @@ class InferenceClient:
                 discarded[FallbackReason.MALFORMED] += 1
                 details.append("reply is not a Decision")
                 continue
-            valid, reason, detail = validate_decision(message, self.cart_id, observation.epoch, observation.seq)
+            valid, invalid, detail = validate_decision(message, self.cart_id, observation.epoch, observation.seq)
             if valid is not None:
                 return InferenceResult(valid, None, time.monotonic() - start, discarded)
-            assert reason is not None
-            discarded[reason] += 1
+            assert invalid is not None
+            discarded[invalid] += 1
             details.append(detail)
-            if reason in _FINAL_FOR_REQUEST:
+            if invalid in _FINAL_FOR_REQUEST:
                 # The server answered this very request and said it has no decision: do not wait.
-                return self._failed(reason, start, discarded, details)
+                return self._failed(invalid, start, discarded, details)
 
     @staticmethod
-    def _failed(reason: FallbackReason, start: float, discarded: Counter[FallbackReason], details: list[str]) -> InferenceResult:
+    def _failed(
+        reason: FallbackReason, start: float, discarded: Counter[FallbackReason], details: list[str]
+    ) -> InferenceResult:
         # A bogus reply is the more telling cause than the deadline it made us miss.
-        worst = next((r for r in (FallbackReason.MALFORMED, FallbackReason.WRONG_EPOCH, FallbackReason.STALE,
-                                  FallbackReason.FORMAT_FAILURE, FallbackReason.SERVER_ERROR) if discarded[r]), reason)
+        worst = next(
+            (
+                r
+                for r in (
+                    FallbackReason.MALFORMED,
+                    FallbackReason.WRONG_EPOCH,
+                    FallbackReason.STALE,
+                    FallbackReason.FORMAT_FAILURE,
+                    FallbackReason.SERVER_ERROR,
+                )
+                if discarded[r]
+            ),
+            reason,
+        )
         return InferenceResult(None, worst, time.monotonic() - start, discarded, "; ".join(details[-3:]))
 
     def close(self) -> None:

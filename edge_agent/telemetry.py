@@ -12,15 +12,16 @@ from services.metrics import MODE_VALUES, EdgeMetrics
 from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
 
 
-def edge_state_message(cart_id: str, state: SupervisorState, actual: Joints, steps: int, model: pb.ModelRef,
-                       server_alive: bool) -> pb.EdgeState:
+def edge_state_message(
+    cart_id: str, state: SupervisorState, actual: Joints, steps: int, model: pb.ModelRef, server_alive: bool
+) -> pb.EdgeState:
     return pb.EdgeState(
         cart_id=cart_id,
-        mode=MODE_TO_PB[state.mode],  # type: ignore[arg-type]
-        stage=STAGE_TO_PB[state.stage] if state.stage is not None else pb.STAGE_UNSPECIFIED,  # type: ignore[arg-type]
+        mode=MODE_TO_PB[state.mode],
+        stage=STAGE_TO_PB[state.stage] if state.stage is not None else pb.STAGE_UNSPECIFIED,
         joints=joints_to_pb(state.setpoint),
         joints_actual=joints_to_pb(actual),
-        last_fallback=reason_to_pb(state.last_reason),  # type: ignore[arg-type]
+        last_fallback=reason_to_pb(state.last_reason),
         fallback_steps=state.fallback_steps,
         fault=state.fault,
         server_alive=server_alive,
@@ -38,13 +39,13 @@ def executed_message(cart_id: str, record: StepRecord) -> pb.ExecutedDecision:
         cart_id=cart_id,
         epoch=record.epoch,
         seq=record.seq,
-        executed_action=action_to_pb(command.action if command.kind is CommandKind.MOVE else None),  # type: ignore[arg-type]
-        reason=reason_to_pb(command.reason),  # type: ignore[arg-type]
+        executed_action=action_to_pb(command.action if command.kind is CommandKind.MOVE else None),
+        reason=reason_to_pb(command.reason),
         requested=joints_to_pb(command.requested),
         sent=joints_to_pb(command.target),
         clamped=command.clamped,
-        mode=MODE_TO_PB[command.mode],  # type: ignore[arg-type]
-        stage=STAGE_TO_PB[record.stage] if record.stage is not None else pb.STAGE_UNSPECIFIED,  # type: ignore[arg-type]
+        mode=MODE_TO_PB[command.mode],
+        stage=STAGE_TO_PB[record.stage] if record.stage is not None else pb.STAGE_UNSPECIFIED,
         sent_mono_ns=int(record.sent_mono * 1e9),
     )
     result = record.result
@@ -52,7 +53,7 @@ def executed_message(cart_id: str, record: StepRecord) -> pb.ExecutedDecision:
         message.decision_latency_s = result.latency_s
         if result.decision is not None:
             message.decision.CopyFrom(result.decision.message)
-            message.requested_action = action_to_pb(result.decision.action)  # type: ignore[assignment]
+            message.requested_action = action_to_pb(result.decision.action)
     return message
 
 

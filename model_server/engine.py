@@ -18,13 +18,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from model_server.backends.base import Backend, BackendRequest, BackendResult
 from protos import pb
 from services.codec import CodecError, decode_jpeg
 from services.domain import Stage
 from services.metrics import ServerMetrics
 from services.wire import PB_TO_STAGE, TARGET_TO_PB, action_to_pb, box_to_pb
-
-from model_server.backends.base import Backend, BackendRequest, BackendResult
 
 log = logging.getLogger(__name__)
 
@@ -98,7 +97,9 @@ class Engine:
         live: list[tuple[_Pending, BackendRequest]] = []
         for item in batch:
             if start >= item.deadline:
-                self._answer(item, pb.DECISION_DEADLINE_EXCEEDED, "deadline passed before inference", "deadline_exceeded")
+                self._answer(
+                    item, pb.DECISION_DEADLINE_EXCEEDED, "deadline passed before inference", "deadline_exceeded"
+                )
                 continue
             stage = PB_TO_STAGE.get(item.observation.stage)
             if stage is None:
@@ -143,9 +144,9 @@ class Engine:
             model=pb.ModelRef(name=model.name, version=model.version, digest=model.digest),
         )
 
-    def _answer(self, item: _Pending, status: int, error: str, outcome: str) -> None:
+    def _answer(self, item: _Pending, status: pb.DecisionStatus, error: str, outcome: str) -> None:
         decision = self._decision(item)
-        decision.status = status  # type: ignore[assignment]
+        decision.status = status
         decision.error = error
         decision.timings.server_id = self.server_id
         self._send(item, decision, outcome)
@@ -155,9 +156,9 @@ class Engine:
         decision.raw_output = result.raw_output
         if result.ok and result.target is not None and result.box is not None and result.action is not None:
             decision.status = pb.DECISION_OK
-            decision.target = TARGET_TO_PB[result.target]  # type: ignore[assignment]
+            decision.target = TARGET_TO_PB[result.target]
             decision.bbox.CopyFrom(box_to_pb(result.box))
-            decision.action = action_to_pb(result.action)  # type: ignore[assignment]
+            decision.action = action_to_pb(result.action)
             outcome = "ok"
         else:
             decision.status = pb.DECISION_FORMAT_FAILURE

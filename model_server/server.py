@@ -8,32 +8,35 @@ from __future__ import annotations
 
 import logging
 import threading
+from wsgiref.simple_server import WSGIServer
+
+import zenoh
 
 from prometheus_client import CollectorRegistry
-
-from services.config import ServerConfig
-from services.metrics import ServerMetrics, serve_metrics
-from services.zenoh_session import open_session
 
 from model_server.backends.base import Backend, create_backend
 from model_server.engine import Engine
 from model_server.zenoh_frontend import ZenohFrontend
+from services.config import ServerConfig
+from services.metrics import ServerMetrics, serve_metrics
+from services.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
 
 
 class ModelServer:
-    def __init__(self, config: ServerConfig, backend: Backend | None = None,
-                 registry: CollectorRegistry | None = None) -> None:
+    def __init__(
+        self, config: ServerConfig, backend: Backend | None = None, registry: CollectorRegistry | None = None
+    ) -> None:
         self.config = config
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = ServerMetrics(self.registry)
         self.backend = backend if backend is not None else create_backend(config.backend)
         self.backend.load()
         self.engine = Engine(self.backend, config.server_id, self.metrics, config.max_batch_size, config.batch_window_s)
-        self._session = None
+        self._session: zenoh.Session | None = None
         self._frontend: ZenohFrontend | None = None
-        self._http = None
+        self._http: WSGIServer | None = None
 
     def start(self) -> None:
         self.engine.start()
@@ -42,8 +45,14 @@ class ModelServer:
         if self.config.http_port:
             self._http, _ = serve_metrics(self.registry, self.config.http_host, self.config.http_port)
         model = self.backend.model
-        log.info("server %s serving pool %r with %s %s (%s)", self.config.server_id, self.config.pool,
-                 model.name, model.version, model.digest[:12])
+        log.info(
+            "server %s serving pool %r with %s %s (%s)",
+            self.config.server_id,
+            self.config.pool,
+            model.name,
+            model.version,
+            model.digest[:12],
+        )
 
     def close(self) -> None:
         if self._frontend is not None:

@@ -12,10 +12,9 @@ import logging
 import zenoh
 from google.protobuf.message import DecodeError
 
+from model_server.engine import Engine
 from protos import pb
 from services import keys
-
-from model_server.engine import Engine
 
 log = logging.getLogger(__name__)
 

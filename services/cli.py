@@ -13,12 +13,15 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from services import config as cfg
 from services.domain import ControlCommand, Stage
+
+if TYPE_CHECKING:
+    import zenoh
 
 app = typer.Typer(
     name="bilivla",
@@ -150,7 +153,9 @@ def serve(
 @app.command()
 def edge(
     config: ConfigOpt = None,
-    sim: Annotated[bool, typer.Option("--sim", help="Drive the simulated phantom (camera and CANopen drives).")] = False,
+    sim: Annotated[
+        bool, typer.Option("--sim", help="Drive the simulated phantom (camera and CANopen drives).")
+    ] = False,
     seed: Annotated[int, typer.Option(help="Simulator seed (anatomy, lighting, start pose).")] = 0,
     cart_id: Annotated[str | None, typer.Option("--cart-id", help="This cart's id.")] = None,
     connect: ConnectOpt = None,
@@ -177,7 +182,7 @@ def edge(
         raise typer.Exit(1) from exc
 
 
-def _operator_session(connect: list[str] | None):  # type: ignore[no-untyped-def]
+def _operator_session(connect: list[str] | None) -> zenoh.Session:
     from services.zenoh_session import ZenohConnectError, open_session
 
     endpoints = list(connect or ["tcp/127.0.0.1:7447"])
@@ -210,7 +215,7 @@ def stage(
             raise typer.Exit(1)
         link.send_stage(target, instruction)
         state = link.wait_for(lambda s: s.stage == _stage_pb(target), 2.0)
-        typer.echo(f"{cart_id}: stage {target.title}" + ("" if state else " sent (no confirmation yet)"))
+        typer.echo(f"{cart_id}: stage {target.label}" + ("" if state else " sent (no confirmation yet)"))
         link.close()
     finally:
         session.close()
@@ -245,7 +250,7 @@ def control(
             raise typer.Exit(1)
         link.send_control(cmd, reason)
         state = link.wait_for(lambda s: True, 1.0)
-        mode = PB_TO_MODE.get(state.mode).value if state is not None and state.mode in PB_TO_MODE else "unknown"
+        mode = PB_TO_MODE[state.mode].value if state is not None and state.mode in PB_TO_MODE else "unknown"
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
         link.close()
     finally:
@@ -257,7 +262,9 @@ def demo(
     seed: Annotated[int, typer.Option(help="Simulator seed.")] = 7,
     step_hz: Annotated[float, typer.Option("--step-hz", help="Decision rate, Hz (the paper runs at 2 Hz).")] = 4.0,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step budget per stage (the paper: 50).")] = 50,
-    out: Annotated[Path, typer.Option(help="Folder for the annotated GIF and the JSON summary.")] = Path("artifacts/demo"),
+    out: Annotated[Path, typer.Option(help="Folder for the annotated GIF and the JSON summary.")] = Path(
+        "artifacts/demo"
+    ),
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     verbose: bool = False,
 ) -> None:

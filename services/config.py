@@ -85,6 +85,11 @@ class CanConfig:
     # How long to wait for each drive when connecting before naming it as silent.
     connect_timeout_s: float = 2.0
     drives: tuple[DriveSpec, ...] = DEFAULT_DRIVES
+    # socketcand server for interface = "socketcand": a CAN bus served over TCP (the simulator's
+    # sim.can_gateway on loopback, or socketcand on a remote CAN host).
+    socketcand_host: str = "127.0.0.1"
+    # TCP port of that server (29536 is socketcand's default).
+    socketcand_port: int = 29536
 
 
 @dataclass
@@ -244,6 +249,8 @@ def _convert(hint: Any, value: Any, name: str) -> Any:
         raise ConfigError(f"{name}: union types are not supported in config")
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
-    if hint in (int, float, str, bool) and not (isinstance(value, hint) and not (hint is int and isinstance(value, bool))):
+    if hint in (int, float, str, bool) and not (
+        isinstance(value, hint) and not (hint is int and isinstance(value, bool))
+    ):
         raise ConfigError(f"{name} must be {hint.__name__}, not {value!r}")
     return value

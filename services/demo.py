@@ -109,7 +109,7 @@ def _stage_summary(stage: Stage, executed: list[pb.ExecutedDecision], success: b
     actions = Counter(PB_TO_ACTION[e.executed_action].value for e in executed if e.executed_action in PB_TO_ACTION)
     return {
         "stage": stage.value,
-        "title": stage.title,
+        "title": stage.label,
         "success": success,
         "steps": len(steps),
         "latency_ms_p50": round(statistics.median(latencies), 2) if latencies else None,
@@ -126,15 +126,37 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
     router_port = free_port()
     endpoint = f"tcp/127.0.0.1:{router_port}"
     deadline = min(0.25, 0.6 / options.step_hz)
-    report: dict[str, Any] = {"seed": options.seed, "step_hz": options.step_hz, "deadline_s": deadline,
-                              "backend": "reference (classical baseline, not BiliVLA)", "stages": []}
+    report: dict[str, Any] = {
+        "seed": options.seed,
+        "step_hz": options.step_hz,
+        "deadline_s": deadline,
+        "backend": "reference (classical baseline, not BiliVLA)",
+        "stages": [],
+    }
     with ProcessGroup(options.out / "logs") as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(router_port, 15.0, router)
         procs.start("server", ["serve", "--connect", endpoint, "--server-id", "demo-server"])
-        procs.start("edge", ["edge", "--sim", "--seed", str(options.seed), "--cart-id", CART, "--connect", endpoint,
-                             "--step-hz", str(options.step_hz), "--deadline", str(deadline), "--metrics-port", "0",
-                             *options.edge_args])
+        procs.start(
+            "edge",
+            [
+                "edge",
+                "--sim",
+                "--seed",
+                str(options.seed),
+                "--cart-id",
+                CART,
+                "--connect",
+                endpoint,
+                "--step-hz",
+                str(options.step_hz),
+                "--deadline",
+                str(deadline),
+                "--metrics-port",
+                "0",
+                *options.edge_args,
+            ],
+        )
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         try:
             _operate(session, options, report)
@@ -155,8 +177,10 @@ def _operate(session: zenoh.Session, options: DemoOptions, report: dict[str, Any
     watcher = _Watcher(session)
     servers: set[str] = set()
     alive = session.liveliness().declare_subscriber(
-        keys.ALIVE_SERVERS, lambda s: servers.add(str(s.key_expr)) if s.kind == zenoh.SampleKind.PUT else None,
-        history=True)
+        keys.ALIVE_SERVERS,
+        lambda s: servers.add(str(s.key_expr)) if s.kind == zenoh.SampleKind.PUT else None,
+        history=True,
+    )
     try:
         if not link.wait_alive(60.0):
             raise RuntimeError("the edge agent did not come up: see artifacts/demo/logs/edge.log")
@@ -169,22 +193,26 @@ def _operate(session: zenoh.Session, options: DemoOptions, report: dict[str, Any
         enabled = False
         for stage in STAGES:
             link.send_stage(stage)
-            if link.wait_for(lambda s, st=stage: s.stage == STAGE_TO_PB[st], 10.0) is None:
-                raise RuntimeError(f"the edge did not confirm stage {stage.title}")
+            wanted = STAGE_TO_PB[stage]
+            if link.wait_for(lambda s: s.stage == wanted, 10.0) is None:  # noqa: B023 - used at once
+                raise RuntimeError(f"the edge did not confirm stage {stage.label}")
             with watcher.lock:
                 first = len(watcher.executed)
                 watcher.latest_truth = None
             if not enabled:
                 link.send_control(ControlCommand.ENABLE, "demo start")
                 enabled = True
-            _say(options, f"stage: {stage.title} …")
+            _say(options, f"stage: {stage.label} …")
             success, fault = _run_stage(link, watcher, stage, options)
             with watcher.lock:
                 executed = [e for e in watcher.executed[first:] if PB_TO_STAGE.get(e.stage) is stage]
             summary = _stage_summary(stage, executed, success, fault)
             report["stages"].append(summary)
-            _say(options, f"  {'success' if success else 'FAILED'} after {summary['steps']} steps"
-                 + (f" (fault: {fault})" if fault else ""))
+            _say(
+                options,
+                f"  {'success' if success else 'FAILED'} after {summary['steps']} steps"
+                + (f" (fault: {fault})" if fault else ""),
+            )
             if fault:
                 # The operator acknowledges the fault and re-enables for the next stage.
                 link.send_control(ControlCommand.RESET, "demo: acknowledged")
@@ -253,7 +281,7 @@ def write_gif(path: Path, executed: list[pb.ExecutedDecision], frames: dict[int,
         category = pb.Target.Name(decision.target).removeprefix("TARGET_").lower() if decision is not None else ""
         action = PB_TO_ACTION.get(e.executed_action)
         stage = PB_TO_STAGE.get(e.stage)
-        caption = f"{stage.title if stage else ''} #{e.seq}"
+        caption = f"{stage.label if stage else ''} #{e.seq}"
         annotated = draw_decision(image, box, category, action, PB_TO_REASON.get(e.reason), caption)
         small = cv2.resize(annotated, (width, width * 3 // 4), interpolation=cv2.INTER_AREA)
         images.append(cv2.cvtColor(small, cv2.COLOR_BGR2RGB))
@@ -263,16 +291,20 @@ def write_gif(path: Path, executed: list[pb.ExecutedDecision], frames: dict[int,
 
 
 def format_report(report: dict[str, Any]) -> str:
-    lines = [f"BiliVLA demo on the simulated phantom (seed {report['seed']}, {report['step_hz']} Hz, "
-             f"deadline {report['deadline_s'] * 1000:.0f} ms, backend {report['backend']})", ""]
+    lines = [
+        f"BiliVLA demo on the simulated phantom (seed {report['seed']}, {report['step_hz']} Hz, "
+        f"deadline {report['deadline_s'] * 1000:.0f} ms, backend {report['backend']})",
+        "",
+    ]
     header = f"{'stage':<24}{'result':<9}{'steps':>6}{'p50 ms':>9}{'p99 ms':>9}  fallbacks"
     lines += [header, "-" * len(header)]
     for s in report["stages"]:
         fallbacks = ", ".join(f"{k} {v}" for k, v in sorted(s["fallbacks"].items())) or "none"
         p50 = "-" if s["latency_ms_p50"] is None else f"{s['latency_ms_p50']:.1f}"
         p99 = "-" if s["latency_ms_p99"] is None else f"{s['latency_ms_p99']:.1f}"
-        lines.append(f"{s['title']:<24}{'success' if s['success'] else 'failed':<9}{s['steps']:>6}{p50:>9}{p99:>9}"
-                     f"  {fallbacks}")
+        lines.append(
+            f"{s['title']:<24}{'success' if s['success'] else 'failed':<9}{s['steps']:>6}{p50:>9}{p99:>9}  {fallbacks}"
+        )
     lines.append("")
     if "gif" in report:
         lines.append(f"annotated run: {report['gif']} ({report['gif_frames']} frames)")

@@ -71,7 +71,7 @@ class Stage(enum.StrEnum):
         return _STAGE_TARGETS[self]
 
     @property
-    def title(self) -> str:
+    def label(self) -> str:
         return _STAGE_TITLES[self]
 
     @property

@@ -1,15 +1,15 @@
 """The Zenoh key space of DESIGN §3, in one place: nothing else builds key strings.
 
-    bilivla/infer/<pool>                 edge → servers   queryable (Observation → Decision)
-    bilivla/cart/<cart>/camera           edge → viewers   JPEG preview, dropped when congested
-    bilivla/cart/<cart>/stage            operator → edge  StageCommand, reliable
-    bilivla/cart/<cart>/control          operator → edge  Control, reliable
-    bilivla/cart/<cart>/state            edge → all       EdgeState
-    bilivla/cart/<cart>/executed         edge → all       ExecutedDecision
-    bilivla/server/<id>/admin/**         operator → server model commands
-    bilivla/alive/cart/<id>              liveliness token of a cart
-    bilivla/alive/server/<id>            liveliness token of a server
-    bilivla/sim/<cart>/truth             simulator → demo / evaluation: the phantom's ground truth
+bilivla/infer/<pool>                 edge → servers   queryable (Observation → Decision)
+bilivla/cart/<cart>/camera           edge → viewers   JPEG preview, dropped when congested
+bilivla/cart/<cart>/stage            operator → edge  StageCommand, reliable
+bilivla/cart/<cart>/control          operator → edge  Control, reliable
+bilivla/cart/<cart>/state            edge → all       EdgeState
+bilivla/cart/<cart>/executed         edge → all       ExecutedDecision
+bilivla/server/<id>/admin/**         operator → server model commands
+bilivla/alive/cart/<id>              liveliness token of a cart
+bilivla/alive/server/<id>            liveliness token of a server
+bilivla/sim/<cart>/truth             simulator → demo / evaluation: the phantom's ground truth
 """
 
 from __future__ import annotations

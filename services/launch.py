@@ -81,9 +81,13 @@ class SimTruthPublisher:
         self._pub.put(message.SerializeToString())
 
 
-def build_edge(config: EdgeConfig, session: zenoh.Session, sim_seed: int | None = None,
-               registry: CollectorRegistry | None = None,
-               subscribers: list[EdgeSubscriber] | None = None) -> EdgeProcess:
+def build_edge(
+    config: EdgeConfig,
+    session: zenoh.Session,
+    sim_seed: int | None = None,
+    registry: CollectorRegistry | None = None,
+    subscribers: list[EdgeSubscriber] | None = None,
+) -> EdgeProcess:
     """Build (not start) the edge agent; with ``sim_seed`` on the simulated cart."""
     registry = registry if registry is not None else CollectorRegistry()
     metrics = EdgeMetrics(registry, config.decision_deadline_s)
@@ -92,6 +96,7 @@ def build_edge(config: EdgeConfig, session: zenoh.Session, sim_seed: int | None 
     subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
     if sim_seed is not None:
         from sim.camera import SimCamera
+
         from sim.drives import SimulatedCart
         from sim.phantom import Phantom
 

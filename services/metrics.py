@@ -31,7 +31,10 @@ class EdgeMetrics:
             registry=registry,
         )
         self.fallbacks = Counter(
-            "bilivla_edge_fallback_total", "Supervisor fallbacks and overrides, by reason.", ["reason"], registry=registry
+            "bilivla_edge_fallback_total",
+            "Supervisor fallbacks and overrides, by reason.",
+            ["reason"],
+            registry=registry,
         )
         self.actions = Counter(
             "bilivla_edge_actions_total", "Actions sent to the drives, by action.", ["action"], registry=registry

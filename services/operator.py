@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -22,18 +23,25 @@ class CartLink:
     def __init__(self, session: zenoh.Session, cart_id: str, operator_id: str = "operator") -> None:
         self.cart_id = cart_id
         self.operator_id = operator_id
-        self._stage = session.declare_publisher(keys.stage(cart_id), congestion_control=zenoh.CongestionControl.BLOCK,
-                                                reliability=zenoh.Reliability.RELIABLE)
+        self._stage = session.declare_publisher(
+            keys.stage(cart_id),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+        )
         self._control = session.declare_publisher(
-            keys.control(cart_id), congestion_control=zenoh.CongestionControl.BLOCK,
-            reliability=zenoh.Reliability.RELIABLE, priority=zenoh.Priority.REAL_TIME, express=True,
+            keys.control(cart_id),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
         )
         self._state: pb.EdgeState | None = None
         self._changed = threading.Condition()
         self._sub = session.declare_subscriber(keys.state(cart_id), self._on_state)
         self._alive: set[str] = set()
-        self._liveliness = session.liveliness().declare_subscriber(keys.alive_cart(cart_id), self._on_alive,
-                                                                   history=True)
+        self._liveliness = session.liveliness().declare_subscriber(
+            keys.alive_cart(cart_id), self._on_alive, history=True
+        )
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         state = pb.EdgeState.FromString(sample.payload.to_bytes())
@@ -58,16 +66,22 @@ class CartLink:
         return self._state
 
     def send_stage(self, stage: Stage, instruction: str = "") -> None:
-        message = pb.StageCommand(stage=STAGE_TO_PB[stage], instruction=instruction,  # type: ignore[arg-type]
-                                  operator_id=self.operator_id)
+        message = pb.StageCommand(
+            stage=STAGE_TO_PB[stage],
+            instruction=instruction,
+            operator_id=self.operator_id,
+        )
         self._stage.put(message.SerializeToString())
 
     def send_control(self, command: ControlCommand, reason: str = "") -> None:
-        message = pb.Control(command=CONTROL_TO_PB[command], operator_id=self.operator_id,  # type: ignore[arg-type]
-                             reason=reason)
+        message = pb.Control(
+            command=CONTROL_TO_PB[command],
+            operator_id=self.operator_id,
+            reason=reason,
+        )
         self._control.put(message.SerializeToString())
 
-    def wait_for(self, predicate, timeout_s: float) -> pb.EdgeState | None:  # type: ignore[no-untyped-def]
+    def wait_for(self, predicate: Callable[[pb.EdgeState], bool], timeout_s: float) -> pb.EdgeState | None:
         """Wait until ``predicate(state)`` holds; returns that state or None on timeout."""
         end = time.monotonic() + timeout_s
         with self._changed:

@@ -36,8 +36,16 @@ def draw_decision(
         x0, y0 = int(box.x * w), int(box.y * h)
         x1, y1 = int((box.x + box.w) * w), int((box.y + box.h) * h)
         cv2.rectangle(out, (x0, y0), (x1 - 1, y1 - 1), GREEN, thick)
-        cv2.putText(out, category, (x0 + 4, max(14, y0 - 6) if y0 > 16 else y0 + int(18 * scale)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale, GREEN, thick, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            category,
+            (x0 + 4, max(14, y0 - 6) if y0 > 16 else y0 + int(18 * scale)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.6 * scale,
+            GREEN,
+            thick,
+            cv2.LINE_AA,
+        )
     centre = (w // 2, h // 2)
     if action is not None:
         bx, by = action.bend_direction
@@ -53,9 +61,25 @@ def draw_decision(
     if override is not None:
         label = f"SUPERVISOR: {override.value.replace('_', ' ')}"
         cv2.rectangle(out, (0, h - int(30 * scale)), (w, h), RED, -1)
-        cv2.putText(out, label, (int(8 * scale), h - int(9 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.6 * scale, WHITE,
-                    thick, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            label,
+            (int(8 * scale), h - int(9 * scale)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.6 * scale,
+            WHITE,
+            thick,
+            cv2.LINE_AA,
+        )
     if caption:
-        cv2.putText(out, caption, (int(8 * scale), int(22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.55 * scale, WHITE,
-                    thick, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            caption,
+            (int(8 * scale), int(22 * scale)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.55 * scale,
+            WHITE,
+            thick,
+            cv2.LINE_AA,
+        )
     return out

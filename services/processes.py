@@ -14,6 +14,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import IO
 
 
 def free_port() -> int:
@@ -40,11 +41,11 @@ class ProcessGroup:
     def __init__(self, log_dir: Path | None = None) -> None:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        self._logs: list[object] = []
+        self._logs: list[IO[bytes]] = []
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
         """Start ``python -m services.cli ARGS`` named ``name``; its output goes to ``<log_dir>/<name>.log``."""
-        out: int | object = subprocess.DEVNULL
+        out: int | IO[bytes] = subprocess.DEVNULL
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
@@ -52,7 +53,7 @@ class ProcessGroup:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
             [sys.executable, "-m", "services.cli", *args],
-            stdout=out,  # type: ignore[arg-type]
+            stdout=out,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
@@ -84,7 +85,7 @@ class ProcessGroup:
         for name in reversed(list(self.procs)):
             self.stop(name)
         for log in self._logs:
-            log.close()  # type: ignore[attr-defined]
+            log.close()
         self._logs.clear()
 
     def __enter__(self) -> ProcessGroup:

@@ -6,29 +6,35 @@ protobuf on the wire.
 
 from __future__ import annotations
 
+from typing import cast
+
 from protos import pb
 from services.domain import Action, Box, ControlCommand, FallbackReason, Joints, Mode, Stage, Target
 
-ACTION_TO_PB: dict[Action, int] = {a: pb.Action.Value(f"ACTION_{a.name}") for a in Action}
+ACTION_TO_PB: dict[Action, pb.Action] = {a: cast(pb.Action, pb.Action.Value(f"ACTION_{a.name}")) for a in Action}
 PB_TO_ACTION: dict[int, Action] = {v: k for k, v in ACTION_TO_PB.items()}
 
-STAGE_TO_PB: dict[Stage, int] = {
+STAGE_TO_PB: dict[Stage, pb.Stage] = {
     Stage.ENTRY_NAVIGATION: pb.STAGE_ENTRY_NAVIGATION,
     Stage.LUMEN_TRAVERSAL: pb.STAGE_LUMEN_TRAVERSAL,
     Stage.CALCULUS_LOCALISATION: pb.STAGE_CALCULUS_LOCALISATION,
 }
 PB_TO_STAGE: dict[int, Stage] = {v: k for k, v in STAGE_TO_PB.items()}
 
-TARGET_TO_PB: dict[Target, int] = {t: pb.Target.Value(f"TARGET_{t.name}") for t in Target}
+TARGET_TO_PB: dict[Target, pb.Target] = {t: cast(pb.Target, pb.Target.Value(f"TARGET_{t.name}")) for t in Target}
 PB_TO_TARGET: dict[int, Target] = {v: k for k, v in TARGET_TO_PB.items()}
 
-MODE_TO_PB: dict[Mode, int] = {m: pb.Mode.Value(f"MODE_{m.name}") for m in Mode}
+MODE_TO_PB: dict[Mode, pb.Mode] = {m: cast(pb.Mode, pb.Mode.Value(f"MODE_{m.name}")) for m in Mode}
 PB_TO_MODE: dict[int, Mode] = {v: k for k, v in MODE_TO_PB.items()}
 
-REASON_TO_PB: dict[FallbackReason, int] = {r: pb.FallbackReason.Value(f"FALLBACK_{r.name}") for r in FallbackReason}
+REASON_TO_PB: dict[FallbackReason, pb.FallbackReason] = {
+    r: cast(pb.FallbackReason, pb.FallbackReason.Value(f"FALLBACK_{r.name}")) for r in FallbackReason
+}
 PB_TO_REASON: dict[int, FallbackReason] = {v: k for k, v in REASON_TO_PB.items()}
 
-CONTROL_TO_PB: dict[ControlCommand, int] = {c: pb.ControlCommand.Value(f"CONTROL_{c.name}") for c in ControlCommand}
+CONTROL_TO_PB: dict[ControlCommand, pb.ControlCommand] = {
+    c: cast(pb.ControlCommand, pb.ControlCommand.Value(f"CONTROL_{c.name}")) for c in ControlCommand
+}
 PB_TO_CONTROL: dict[int, ControlCommand] = {v: k for k, v in CONTROL_TO_PB.items()}
 
 
@@ -48,7 +54,7 @@ def box_from_pb(msg: pb.BoundingBox) -> Box:
     return Box(msg.x, msg.y, msg.w, msg.h)
 
 
-def reason_to_pb(reason: FallbackReason | None) -> int:
+def reason_to_pb(reason: FallbackReason | None) -> pb.FallbackReason:
     return pb.FALLBACK_NONE if reason is None else REASON_TO_PB[reason]
 
 
@@ -56,5 +62,5 @@ def reason_from_pb(value: int) -> FallbackReason | None:
     return PB_TO_REASON.get(value)
 
 
-def action_to_pb(action: Action | None) -> int:
+def action_to_pb(action: Action | None) -> pb.Action:
     return pb.ACTION_UNSPECIFIED if action is None else ACTION_TO_PB[action]

@@ -45,15 +45,30 @@ class ScriptedBackend(Backend):
                 out.append(BackendResult(ok=False, raw_output="{garbage", error="unterminated object"))
             else:
                 assert request.image.shape == (48, 64, 3)
-                out.append(BackendResult(ok=True, target=Target.LUMEN, box=Box(0.1, 0.2, 0.3, 0.4),
-                                         action=Action.RIGHT_DOWN, raw_output="{}"))
+                out.append(
+                    BackendResult(
+                        ok=True,
+                        target=Target.LUMEN,
+                        box=Box(0.1, 0.2, 0.3, 0.4),
+                        action=Action.RIGHT_DOWN,
+                        raw_output="{}",
+                    )
+                )
         return out
 
 
 def _observation(seq: int, deadline_s: float = 0.5) -> pb.Observation:
     jpeg = encode_jpeg(np.full((48, 64, 3), 120, np.uint8))
-    return pb.Observation(cart_id="cart-1", epoch=1, seq=seq, stage=pb.STAGE_LUMEN_TRAVERSAL, jpeg=jpeg,
-                          width=64, height=48, deadline_s=deadline_s)
+    return pb.Observation(
+        cart_id="cart-1",
+        epoch=1,
+        seq=seq,
+        stage=pb.STAGE_LUMEN_TRAVERSAL,
+        jpeg=jpeg,
+        width=64,
+        height=48,
+        deadline_s=deadline_s,
+    )
 
 
 def _engine(backend: Backend, registry: CollectorRegistry, **kwargs: object) -> Engine:
@@ -76,8 +91,10 @@ def test_engine_answers_and_names_the_model() -> None:
     assert (decision.model.name, decision.model.version, decision.model.digest) == ("scripted", "3", "c0ffee")
     assert decision.timings.server_id == "gpu-1" and decision.timings.total_s > 0
     assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "ok"}) == 1
-    assert registry.get_sample_value("bilivla_server_model_info", {"name": "scripted", "version": "3",
-                                                                   "digest": "c0ffee"}) == 1
+    assert (
+        registry.get_sample_value("bilivla_server_model_info", {"name": "scripted", "version": "3", "digest": "c0ffee"})
+        == 1
+    )
     engine.stop()
 
 

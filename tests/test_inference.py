@@ -22,8 +22,13 @@ DEADLINE = 0.2
 
 def _good(obs: pb.Observation, **changes: object) -> pb.Decision:
     decision = pb.Decision(
-        cart_id=obs.cart_id, epoch=obs.epoch, seq=obs.seq, status=pb.DECISION_OK, target=pb.TARGET_PAPILLA,
-        bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2), action=pb.ACTION_FORWARD,
+        cart_id=obs.cart_id,
+        epoch=obs.epoch,
+        seq=obs.seq,
+        status=pb.DECISION_OK,
+        target=pb.TARGET_PAPILLA,
+        bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2),
+        action=pb.ACTION_FORWARD,
         model=pb.ModelRef(name="test", version="1", digest="00"),
     )
     for key, value in changes.items():
@@ -37,8 +42,12 @@ def _good(obs: pb.Observation, **changes: object) -> pb.Decision:
 class FakeServer:
     """A real queryable on the pool whose replies are scripted per test; declares server liveliness."""
 
-    def __init__(self, session: zenoh.Session, script: Callable[[pb.Observation], list[bytes | tuple[float, bytes]]],
-                 server_id: str = "fake") -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        script: Callable[[pb.Observation], list[bytes | tuple[float, bytes]]],
+        server_id: str = "fake",
+    ) -> None:
         self.script = script
         self._queryable = session.declare_queryable(keys.infer("default"), self._on_query, complete=True)
         self._token = session.liveliness().declare_token(keys.alive_server(server_id))
@@ -109,15 +118,30 @@ def test_valid_reply(zsession) -> None:  # type: ignore[no-untyped-def]
         (lambda obs: [os.urandom(64)], FallbackReason.MALFORMED),
         (lambda obs: [b"\xff" * 10], FallbackReason.MALFORMED),
         (lambda obs: [_good(obs, action=pb.ACTION_UNSPECIFIED).SerializeToString()], FallbackReason.MALFORMED),
-        (lambda obs: [_good(obs, bbox=pb.BoundingBox(x=0.9, y=0.1, w=0.5, h=0.2)).SerializeToString()],
-         FallbackReason.MALFORMED),
+        (
+            lambda obs: [_good(obs, bbox=pb.BoundingBox(x=0.9, y=0.1, w=0.5, h=0.2)).SerializeToString()],
+            FallbackReason.MALFORMED,
+        ),
         (lambda obs: [_good(obs, model=pb.ModelRef()).SerializeToString()], FallbackReason.MALFORMED),
-        (lambda obs: [_good(obs, status=pb.DECISION_FORMAT_FAILURE).SerializeToString()],
-         FallbackReason.FORMAT_FAILURE),
+        (
+            lambda obs: [_good(obs, status=pb.DECISION_FORMAT_FAILURE).SerializeToString()],
+            FallbackReason.FORMAT_FAILURE,
+        ),
         (lambda obs: [_good(obs, status=pb.DECISION_SERVER_ERROR).SerializeToString()], FallbackReason.SERVER_ERROR),
     ],
-    ids=["late", "wrong-epoch", "stale-seq", "other-cart", "random-bytes", "garbage", "no-action", "box-outside",
-         "no-model", "format-failure", "server-error"],
+    ids=[
+        "late",
+        "wrong-epoch",
+        "stale-seq",
+        "other-cart",
+        "random-bytes",
+        "garbage",
+        "no-action",
+        "box-outside",
+        "no-model",
+        "format-failure",
+        "server-error",
+    ],
 )
 def test_bad_replies_are_failures(zsession, script, reason: FallbackReason) -> None:  # type: ignore[no-untyped-def]
     server = FakeServer(zsession(), script)
@@ -135,9 +159,12 @@ def test_bad_replies_are_failures(zsession, script, reason: FallbackReason) -> N
 
 def test_wrong_then_right_reply_is_accepted_and_counted(zsession) -> None:  # type: ignore[no-untyped-def]
     def script(obs: pb.Observation) -> list[bytes | tuple[float, bytes]]:
-        return [_good(obs, epoch=obs.epoch + 7).SerializeToString(), os.urandom(20),
-                _good(obs, action=pb.ACTION_LEFT).SerializeToString(),
-                _good(obs, action=pb.ACTION_RIGHT).SerializeToString()]  # a duplicate: never seen
+        return [
+            _good(obs, epoch=obs.epoch + 7).SerializeToString(),
+            os.urandom(20),
+            _good(obs, action=pb.ACTION_LEFT).SerializeToString(),
+            _good(obs, action=pb.ACTION_RIGHT).SerializeToString(),
+        ]  # a duplicate: never seen
 
     server = FakeServer(zsession(), script)
     client = _client(zsession())

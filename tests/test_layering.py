@@ -54,8 +54,9 @@ def test_edge_extra_installs_without_torch(tmp_path: Path) -> None:
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     py = venv / "bin" / "python"
     subprocess.run([str(py), "-m", "pip", "install", "--quiet", f"{ROOT}[edge]"], check=True, cwd=tmp_path)
-    listed = subprocess.run([str(py), "-m", "pip", "list", "--format=freeze"], check=True, capture_output=True,
-                            text=True, cwd=tmp_path).stdout.lower()
+    listed = subprocess.run(
+        [str(py), "-m", "pip", "list", "--format=freeze"], check=True, capture_output=True, text=True, cwd=tmp_path
+    ).stdout.lower()
     installed = {line.split("==")[0] for line in listed.splitlines()}
     assert not installed & HEAVY, f"the edge extra pulled in {installed & HEAVY}"
     code = (
@@ -65,6 +66,7 @@ def test_edge_extra_installs_without_torch(tmp_path: Path) -> None:
     )
     out = subprocess.run([str(py), "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path)
     assert out.stdout.strip() == "ok"
-    help_text = subprocess.run([str(venv / "bin" / "bilivla"), "edge", "--help"], check=True, capture_output=True,
-                               text=True, cwd=tmp_path).stdout
+    help_text = subprocess.run(
+        [str(venv / "bin" / "bilivla"), "edge", "--help"], check=True, capture_output=True, text=True, cwd=tmp_path
+    ).stdout
     assert "edge agent" in help_text

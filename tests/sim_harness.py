@@ -1,0 +1,165 @@
+"""An edge agent on the simulated cart, in the test's own process, against a Zenoh router on loopback.
+
+The simulated drives stay inspectable (set-points received, quick stops) because python-can's
+virtual bus lives in this process; the model server can run as a real separate process.
+"""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from edge_agent.records import StepRecord
+from protos import pb
+from services import keys
+from services.config import EdgeConfig, load
+from services.launch import EdgeProcess, build_edge
+from services.operator import CartLink
+from services.zenoh_session import client_config, open_session
+
+
+class Recorder:
+    """Keeps every StepRecord (a subscriber of the edge loop)."""
+
+    def __init__(self) -> None:
+        self.records: list[StepRecord] = []
+
+    def on_step(self, record: StepRecord) -> None:
+        self.records.append(record)
+
+
+class SimEdge:
+    def __init__(self, router_port: int, seed: int = 3, **overrides: Any) -> None:
+        self.cart_id = f"cart-{uuid.uuid4().hex[:6]}"
+        settings: dict[str, Any] = {
+            "cart_id": self.cart_id,
+            "zenoh.mode": "client",
+            "zenoh.connect": [f"tcp/127.0.0.1:{router_port}"],
+            "can.channel": f"test-{uuid.uuid4().hex}",
+            "metrics_port": 0,
+            "step_hz": 5.0,
+            "decision_deadline_s": 0.15,
+        }
+        settings.update(overrides)
+        self.config = load(None, EdgeConfig, settings)
+        self.session = open_session(self.config.zenoh)
+        self.recorder = Recorder()
+        self.process: EdgeProcess = build_edge(self.config, self.session, sim_seed=seed, subscribers=[self.recorder])
+        self.process.agent.start()
+        self.operator_session = open_session(client_config(router_port))
+        self.link = CartLink(self.operator_session, self.cart_id, operator_id="test")
+        assert self.link.wait_alive(10), "the edge did not declare its liveliness token"
+
+    @property
+    def agent(self):  # type: ignore[no-untyped-def]
+        return self.process.agent
+
+    @property
+    def cart(self):  # type: ignore[no-untyped-def]
+        return self.process.sim_cart
+
+    @property
+    def mode(self) -> str:
+        return self.agent.supervisor.state.mode.value
+
+    def wait(self, predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
+        """Poll ``predicate`` until true; returns when it became true (monotonic). Fails with ``what``."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if predicate():
+                return time.monotonic()
+            time.sleep(0.005)
+        raise AssertionError(
+            f"timed out after {timeout_s} s waiting for {what}; mode {self.mode}, "
+            f"fault {self.agent.supervisor.state.fault!r}"
+        )
+
+    def start_stage(self, stage_pb: int, enable: bool = True) -> None:
+        from services.domain import ControlCommand
+        from services.wire import PB_TO_STAGE
+
+        self.link.send_stage(PB_TO_STAGE[stage_pb])
+        self.wait(lambda: self.agent.supervisor.state.stage is PB_TO_STAGE[stage_pb], 5, "the stage")
+        if enable:
+            self.link.send_control(ControlCommand.ENABLE)
+            self.wait(lambda: self.mode == "autonomous", 5, "autonomous mode")
+
+    def control(self, command: str) -> None:
+        from services.domain import ControlCommand
+
+        self.link.send_control(ControlCommand(command))
+
+    def model_steps(self) -> list[StepRecord]:
+        return [r for r in self.recorder.records if r.source == "step"]
+
+    def close(self) -> None:
+        self.link.close()
+        self.operator_session.close()
+        self.process.close()
+        self.session.close()
+
+
+def roller_targets(cart: Any, since: float, node_id: int = 3) -> list[int]:
+    return [r.target_counts for r in cart.setpoint_log if r.node_id == node_id and r.received_mono >= since]
+
+
+def bend_targets(cart: Any, since: float) -> list[tuple[int, int]]:
+    return [(r.node_id, r.target_counts) for r in cart.setpoint_log if r.node_id in (1, 2) and r.received_mono >= since]
+
+
+class ScriptedServer:
+    """A real queryable on the pool answering from a script: (delay_s, payload) per query."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        script: Callable[[pb.Observation, int], list[tuple[float, bytes]]],
+        server_id: str = "scripted",
+    ) -> None:
+        import threading
+
+        self._threading = threading
+        self.script = script
+        self.count = 0
+        self._queryable = session.declare_queryable(keys.infer("default"), self._on_query, complete=True)
+        self._token = session.liveliness().declare_token(keys.alive_server(server_id))
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        obs = pb.Observation.FromString(query.payload.to_bytes())
+        self.count += 1
+        n = self.count
+        key = query.key_expr
+
+        def answer() -> None:
+            try:
+                for delay, payload in self.script(obs, n):
+                    time.sleep(delay)
+                    query.reply(key, payload)
+            finally:
+                query.drop()
+
+        self._threading.Thread(target=answer, daemon=True).start()
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self._queryable.undeclare()
+
+
+def decision(obs: pb.Observation, action: int = pb.ACTION_FORWARD, **changes: Any) -> pb.Decision:
+    d = pb.Decision(
+        cart_id=obs.cart_id,
+        epoch=obs.epoch,
+        seq=obs.seq,
+        status=pb.DECISION_OK,
+        target=pb.TARGET_PAPILLA,
+        bbox=pb.BoundingBox(x=0.45, y=0.45, w=0.1, h=0.1),
+        action=action,
+        model=pb.ModelRef(name="scripted", version="1", digest="0"),
+    )
+    for key, value in changes.items():
+        setattr(d, key, value)
+    return d

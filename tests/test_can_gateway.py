@@ -4,12 +4,14 @@ the simulated drives stop on their own within three heartbeat periods."""
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import subprocess
 import sys
 import time
 import uuid
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -119,8 +121,12 @@ def test_clients_see_each_other_like_nodes_on_one_bus(gateway: SocketcandGateway
 
 @pytest.mark.timeout(10)
 def test_a_wrong_channel_is_refused(gateway: SocketcandGateway) -> None:
-    with pytest.raises(can.CanError, match="error"):
-        can.Bus(interface="socketcand", channel="can7", host="127.0.0.1", port=gateway.port)
+    # python-can's client raises from __init__ without closing its socket: let it go quietly here.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResourceWarning)
+        with pytest.raises(can.CanError, match="no bus 'can7' here"):
+            can.Bus(interface="socketcand", channel="can7", host="127.0.0.1", port=gateway.port)
+        gc.collect()
 
 
 @pytest.mark.timeout(10)
@@ -176,7 +182,7 @@ time.sleep(60)
 
 @pytest.mark.timeout(30)
 def test_sigkill_of_the_edge_process_quick_stops_every_drive(
-    gateway: SocketcandGateway, channel: str, record_property: Callable[[str, object], None]
+    gateway: SocketcandGateway, channel: str, record_testsuite_property: Callable[[str, object], None]
 ) -> None:
     with SimulatedCart(CanConfig(channel=channel)) as cart:
         edge = subprocess.Popen(
@@ -193,7 +199,7 @@ def test_sigkill_of_the_edge_process_quick_stops_every_drive(
             assert line.startswith("moving"), (
                 f"edge process failed: {line!r} {edge.stderr.read() if edge.stderr else ''}"
             )
-            record_property("edge_connect_enable_s", float(line.split()[1]))
+            record_testsuite_property("gateway_edge_connect_enable_s", float(line.split()[1]))
             start_position = cart.drives[3].position_counts
             wait_for(lambda: cart.drives[3].position_counts > start_position, 1.0, "the rollers to move")
             assert all(d.state is PowerState.OPERATION_ENABLED for d in cart.drives.values())
@@ -211,7 +217,7 @@ def test_sigkill_of_the_edge_process_quick_stops_every_drive(
                 edge.stderr.close()
 
         stopped_after = max(t for t in cart.quick_stop_times.values() if t is not None) - killed
-        record_property("quick_stop_after_sigkill_s", stopped_after)
+        record_testsuite_property("gateway_quick_stop_after_sigkill_s", stopped_after)
         assert all(t is not None and t > killed for t in cart.quick_stop_times.values())
         # Three heartbeat periods, plus a generous margin for this loaded two-core machine.
         assert stopped_after <= 3 * HEARTBEAT_S + 0.25

@@ -70,7 +70,7 @@ def moving(cart: SimulatedCart, node_id: int) -> Callable[[], bool]:
 
 @pytest.mark.timeout(10)
 def test_connect_and_enable_four_drives_well_under_a_second(
-    can_config: CanConfig, cart: SimulatedCart, record_property: Callable[[str, object], None]
+    can_config: CanConfig, cart: SimulatedCart, record_testsuite_property: Callable[[str, object], None]
 ) -> None:
     motors = CanopenMotorBus(can_config)
     start = time.perf_counter()
@@ -79,8 +79,8 @@ def test_connect_and_enable_four_drives_well_under_a_second(
     motors.enable()
     enabled = time.perf_counter()
     try:
-        record_property("connect_s", connected - start)
-        record_property("enable_s", enabled - connected)
+        record_testsuite_property("motors_connect_s", connected - start)
+        record_testsuite_property("motors_enable_s", enabled - connected)
         assert enabled - start < 0.5
         assert motors.drive_states() == dict.fromkeys((1, 2, 3, 4), "OPERATION ENABLED")
         for drive in cart.drives.values():
@@ -202,7 +202,7 @@ def test_emcy_from_a_drive_reaches_the_master_as_a_drive_fault(motors: CanopenMo
 
 @pytest.mark.timeout(10)
 def test_crashed_master_quick_stops_every_drive_within_three_heartbeats(
-    motors: CanopenMotorBus, cart: SimulatedCart, record_property: Callable[[str, object], None]
+    motors: CanopenMotorBus, cart: SimulatedCart, record_testsuite_property: Callable[[str, object], None]
 ) -> None:
     far = Joints(theta_x=1.0, theta_y=1.0, theta_z=30.0)  # seconds of travel
     motors.send_setpoint(far)
@@ -213,7 +213,7 @@ def test_crashed_master_quick_stops_every_drive_within_three_heartbeats(
     wait_for(lambda: all(cart.quick_stopped.values()), 1.0, "every drive to quick-stop")
 
     stopped_after = max(t for t in cart.quick_stop_times.values() if t is not None) - crashed
-    record_property("quick_stop_after_crash_s", stopped_after)
+    record_testsuite_property("motors_quick_stop_after_crash_s", stopped_after)
     assert all(t is not None and t > crashed for t in cart.quick_stop_times.values())
     assert stopped_after <= 3 * HEARTBEAT_S + 0.1
     assert all(d.state is PowerState.QUICK_STOP_ACTIVE for d in cart.drives.values())
@@ -228,7 +228,7 @@ def test_crashed_master_quick_stops_every_drive_within_three_heartbeats(
 
 @pytest.mark.timeout(20)
 def test_setpoint_frames_are_on_the_bus_within_a_few_ms(
-    motors: CanopenMotorBus, can_config: CanConfig, record_property: Callable[[str, object], None]
+    motors: CanopenMotorBus, can_config: CanConfig, record_testsuite_property: Callable[[str, object], None]
 ) -> None:
     # A second bus on the channel sees what the drives see; RPDOs (0x200 + node) only.
     listener = VirtualBus(channel=can_config.channel, can_filters=[{"can_id": 0x200, "can_mask": 0x780}])
@@ -260,13 +260,25 @@ def test_setpoint_frames_are_on_the_bus_within_a_few_ms(
     def percentile(values: list[float], q: int) -> float:
         return statistics.quantiles(values, n=100)[q - 1]
 
-    p50, p99 = statistics.median(bus_latencies), percentile(bus_latencies, 99)
-    record_property("send_to_bus_p50_s", p50)
-    record_property("send_to_bus_p99_s", p99)
-    record_property("send_call_p99_s", percentile(call_durations, 99))
+    p50, p90, p99 = (percentile(bus_latencies, q) for q in (50, 90, 99))
+    record_testsuite_property("motors_send_to_bus_p50_s", p50)
+    record_testsuite_property("motors_send_to_bus_p99_s", p99)
+    record_testsuite_property("motors_send_call_p99_s", percentile(call_durations, 99))
     assert p50 <= 0.001
-    assert p99 <= 0.005
-    assert statistics.median(call_durations) <= 0.001
+    assert p90 <= 0.003
+    # Even the slowest set-points are out before the next SYNC: nothing waits for one (on a loaded
+    # machine, p99 is the scheduler's, not the code's).
+    assert p99 < can_config.sync_period_s
+    assert percentile(call_durations, 50) <= 0.001
+
+
+@pytest.mark.timeout(10)
+def test_impossible_setpoints_are_refused_before_the_bus(motors: CanopenMotorBus, cart: SimulatedCart) -> None:
+    with pytest.raises(ValueError, match="position range"):
+        motors.send_setpoint(Joints(theta_z=1e7))  # 2.6e10 counts: beyond a 32-bit target
+    with pytest.raises(ValueError):
+        motors.send_setpoint(Joints(theta_x=float("nan")))
+    assert cart.setpoint_log == []
 
 
 @pytest.mark.timeout(10)

@@ -1,0 +1,705 @@
+"""Simulated CiA 402 drives: the cart's four motors as CANopen slaves on a python-can bus.
+
+They are the fake the tests use instead of mocks. The edge's CANopen master talks to them over CAN as
+it talks to real drives (SDO configuration, NMT, PDOs on SYNC, heartbeats, EMCY), and the simulated
+phantom reads the endoscope's pose from their actual positions: nothing reaches the simulated tip
+except through CAN.
+
+Each ``SimulatedDrive`` is a ``canopen.LocalNode`` with an object dictionary built here, and adds what
+``LocalNode`` leaves to the application:
+
+- the CiA 402 power state machine (controlword 0x6040 → statusword 0x6041): shutdown, switch on,
+  enable / disable operation, disable voltage, quick stop (0x605A says what follows), fault reset;
+- profile position mode (0x6060 = 1): a rising edge of controlword bit 4 takes the target 0x607A
+  (bit 5 change set immediately, bit 6 relative, bit 8 halt) and sets statusword bit 12 until bit 4
+  falls; the position moves towards the target at the profile velocity 0x6081 (``step()``, 1 kHz);
+- PDOs as the master configures them over SDO (0x1400/0x1600 receive, 0x1800/0x1A00 transmit),
+  active in NMT OPERATIONAL; transmit PDOs of types 1–240 go out on SYNC;
+- its own heartbeat (0x1017) and a consumer of the master's (0x1016): when the master has been
+  silent for longer than the consumer time, EMCY 0x8130 and the abort connection option 0x6007
+  (3 = quick stop: QUICK STOP ACTIVE, motion halts at once);
+- fault injection: ``silence()`` (the node answers nothing any more) and ``inject_fault(code)``
+  (EMCY, then FAULT).
+
+``SimulatedCart`` puts the drives of a ``CanConfig`` on one bus (python-can's ``virtual`` bus named
+``config.channel`` unless given another) and runs their motion in one 1 kHz thread. Other processes
+reach that bus through ``sim.can_gateway``.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+
+import can
+import canopen
+from canopen import objectdictionary as od
+from canopen.sdo import SdoAbortedError
+
+from services.cart import DriveSpec, counts_to_joints
+from services.config import CanConfig
+from services.domain import Joints
+
+log = logging.getLogger(__name__)
+
+PROFILE_POSITION = 1
+DEVICE_TYPE_CIA402_SERVO = 0x00020192
+# A geared DC motor's encoder: fast enough that one step of the edge loop (≤ 0.5 rad, ~1300 counts)
+# completes in ~26 ms, as DESIGN's 2 Hz loop expects.
+DEFAULT_PROFILE_VELOCITY = 50_000  # counts/s
+EMCY_HEARTBEAT_LOST = 0x8130  # CiA 301: life guard error or heartbeat error
+EMCY_OVERCURRENT = 0x2310  # CiA 402: continuous over-current
+
+_CW_NEW_SETPOINT = 1 << 4
+_CW_CHANGE_IMMEDIATELY = 1 << 5
+_CW_RELATIVE = 1 << 6
+_CW_FAULT_RESET = 1 << 7
+_CW_HALT = 1 << 8
+_SW_VOLTAGE_ENABLED = 1 << 4
+_SW_REMOTE = 1 << 9
+_SW_TARGET_REACHED = 1 << 10
+_SW_SETPOINT_ACK = 1 << 12
+
+
+class PowerState(enum.Enum):
+    """CiA 402 power states; the value is the state's pattern in the statusword."""
+
+    NOT_READY_TO_SWITCH_ON = 0x0000
+    SWITCH_ON_DISABLED = 0x0040
+    READY_TO_SWITCH_ON = 0x0021
+    SWITCHED_ON = 0x0023
+    OPERATION_ENABLED = 0x0027
+    QUICK_STOP_ACTIVE = 0x0007
+    FAULT_REACTION_ACTIVE = 0x000F
+    FAULT = 0x0008
+
+
+_POWERED = {
+    PowerState.READY_TO_SWITCH_ON,
+    PowerState.SWITCHED_ON,
+    PowerState.OPERATION_ENABLED,
+    PowerState.QUICK_STOP_ACTIVE,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointRecord:
+    """A set-point a drive accepted (rising edge of controlword bit 4)."""
+
+    received_mono: float  # time.monotonic() when the drive took it
+    node_id: int
+    target_counts: int
+    frame_timestamp: float | None  # the CAN frame's bus timestamp (time.time() on virtual); None via SDO
+
+
+@dataclass(frozen=True, slots=True)
+class _Pdo:
+    cob_id: int
+    transmission_type: int
+    entries: tuple[tuple[int, int, int], ...]  # (index, subindex, bits) in frame order
+
+
+def _variable(
+    index: int, subindex: int, name: str, data_type: int, access: str = "rw", default: int | None = None
+) -> od.ODVariable:
+    var = od.ODVariable(name, index, subindex)
+    var.data_type = data_type
+    var.access_type = access
+    var.default = default
+    var.pdo_mappable = index >= 0x6000
+    return var
+
+
+def _record(index: int, name: str, members: Sequence[od.ODVariable], sub0_access: str = "ro") -> od.ODRecord:
+    record = od.ODRecord(name, index)
+    highest = max(m.subindex for m in members)
+    record.add_member(_variable(index, 0, "Highest sub-index supported", od.UNSIGNED8, sub0_access, highest))
+    for member in members:
+        record.add_member(member)
+    return record
+
+
+def _mapping_entry(index: int, bits: int, subindex: int = 0) -> int:
+    return index << 16 | subindex << 8 | bits
+
+
+def drive_object_dictionary(node_id: int, profile_velocity: int = DEFAULT_PROFILE_VELOCITY) -> od.ObjectDictionary:
+    """The simulated drive's object dictionary, as a vendor's EDS would describe it.
+
+    Defaults follow a typical drive out of the box: RPDO1 / TPDO1 mapped and enabled (TPDO1
+    event-driven), PDOs 2–4 disabled, no heartbeat, no heartbeat consumer, no operation mode.
+    """
+    d = od.ObjectDictionary()
+    for obj in (
+        _variable(0x1000, 0, "Device type", od.UNSIGNED32, "ro", DEVICE_TYPE_CIA402_SERVO),
+        _variable(0x1001, 0, "Error register", od.UNSIGNED8, "ro", 0),
+        _record(0x1016, "Consumer heartbeat time", [_variable(0x1016, 1, "Consumer 1", od.UNSIGNED32, "rw", 0)]),
+        _variable(0x1017, 0, "Producer heartbeat time", od.UNSIGNED16, "rw", 0),
+        _record(
+            0x1018,
+            "Identity object",
+            [
+                _variable(0x1018, 1, "Vendor-ID", od.UNSIGNED32, "ro", 0),
+                _variable(0x1018, 2, "Product code", od.UNSIGNED32, "ro", 0x0B11),
+                _variable(0x1018, 3, "Revision number", od.UNSIGNED32, "ro", 1),
+                _variable(0x1018, 4, "Serial number", od.UNSIGNED32, "ro", node_id),
+            ],
+        ),
+        _variable(0x603F, 0, "Error code", od.UNSIGNED16, "ro", 0),
+        _variable(0x6007, 0, "Abort connection option code", od.INTEGER16, "rw", 1),
+        _variable(0x6040, 0, "Controlword", od.UNSIGNED16, "rw", 0),
+        _variable(0x6041, 0, "Statusword", od.UNSIGNED16, "ro"),
+        _variable(0x605A, 0, "Quick stop option code", od.INTEGER16, "rw", 2),
+        _variable(0x6060, 0, "Modes of operation", od.INTEGER8, "rw", 0),
+        _variable(0x6061, 0, "Modes of operation display", od.INTEGER8, "ro"),
+        _variable(0x6064, 0, "Position actual value", od.INTEGER32, "ro"),
+        _variable(0x607A, 0, "Target position", od.INTEGER32, "rw", 0),
+        _variable(0x6081, 0, "Profile velocity", od.UNSIGNED32, "rw", profile_velocity),
+        _variable(0x6502, 0, "Supported drive modes", od.UNSIGNED32, "ro", 0x0001),
+    ):
+        d.add_object(obj)
+    defaults = {
+        0x1600: [_mapping_entry(0x6040, 16), _mapping_entry(0x607A, 32)],
+        0x1A00: [_mapping_entry(0x6041, 16), _mapping_entry(0x6064, 32)],
+    }
+    for n in range(4):
+        for comm, mapping, base, transmission in (
+            (0x1400 + n, 0x1600 + n, 0x200, 255),
+            (0x1800 + n, 0x1A00 + n, 0x180, 254),
+        ):
+            cob_id = base + 0x100 * n + node_id
+            d.add_object(
+                _record(
+                    comm,
+                    f"PDO communication parameter 0x{comm:04X}",
+                    [
+                        _variable(comm, 1, "COB-ID", od.UNSIGNED32, "rw", cob_id if n == 0 else cob_id | 1 << 31),
+                        _variable(comm, 2, "Transmission type", od.UNSIGNED8, "rw", transmission),
+                        _variable(comm, 3, "Inhibit time", od.UNSIGNED16, "rw", 0),
+                        _variable(comm, 5, "Event timer", od.UNSIGNED16, "rw", 0),
+                    ],
+                )
+            )
+            entries = defaults.get(mapping, [])
+            record = _record(
+                mapping,
+                f"PDO mapping parameter 0x{mapping:04X}",
+                [
+                    _variable(
+                        mapping,
+                        i,
+                        f"Mapped object {i}",
+                        od.UNSIGNED32,
+                        "rw",
+                        entries[i - 1] if i <= len(entries) else 0,
+                    )
+                    for i in range(1, 9)
+                ],
+                sub0_access="rw",
+            )
+            record[0].default = len(entries)
+            d.add_object(record)
+    return d
+
+
+def _error_register(code: int) -> int:
+    """CiA 301 error register (0x1001) for an EMCY code: generic bit plus the error's class."""
+    by_class = {0x2: 0x02, 0x3: 0x04, 0x4: 0x08, 0x8: 0x10}
+    return 0x01 | by_class.get(code >> 12, 0)
+
+
+class SimulatedDrive:
+    """One CiA 402 drive in profile position mode (see the module docstring).
+
+    Thread safety: the CAN receive thread (SDO, NMT, PDOs, SYNC, heartbeats) and the cart's motion
+    thread (``step``) share the drive's state under one lock.
+    """
+
+    def __init__(
+        self, spec: DriveSpec, position_counts: int = 0, profile_velocity: int = DEFAULT_PROFILE_VELOCITY
+    ) -> None:
+        self.spec = spec
+        self.node = canopen.LocalNode(spec.node_id, drive_object_dictionary(spec.node_id, profile_velocity))
+        self.node.add_read_callback(self._on_read)
+        self.node.add_write_callback(self._on_write)
+        self.setpoint_log: list[SetpointRecord] = []
+        self._lock = threading.RLock()
+        self._network: canopen.Network | None = None
+        self._silent = False
+        self._state = PowerState.NOT_READY_TO_SWITCH_ON
+        self._controlword = 0
+        self._mode = 0
+        self._position = float(position_counts)
+        self._target = float(position_counts)
+        self._pending_target: float | None = None
+        self._target_register = 0
+        self._velocity = float(profile_velocity)
+        self._setpoint_ack = False
+        self._abort_connection_option = 1
+        self._quick_stop_option = 2
+        self._error_code = 0
+        self._error_register = 0
+        self._last_step: float | None = None
+        self._rx_timestamp: float | None = None
+        # Heartbeat consumer (0x1016:1): whose heartbeat, how long it may be missing, when last seen.
+        self._consumer_id = 0
+        self._consumer_time_s = 0.0
+        self._master_seen_at: float | None = None
+        self._master_lost = False
+        self._pdo_active = False
+        self._rpdos: dict[int, _Pdo] = {}
+        self._tpdos: list[_Pdo] = []
+        self._sync_count = 0
+        self.quick_stopped = False
+        self.quick_stopped_at: float | None = None  # time.monotonic()
+
+    # -- public state ------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> PowerState:
+        return self._state
+
+    @property
+    def position_counts(self) -> int:
+        return round(self._position)
+
+    @property
+    def statusword(self) -> int:
+        with self._lock:
+            return self._statusword()
+
+    @property
+    def nmt_state(self) -> str:
+        return self.node.nmt.state
+
+    @property
+    def is_silent(self) -> bool:
+        return self._silent
+
+    def read(self, index: int, subindex: int = 0) -> int:
+        """An integer object's value, as an SDO upload would return it. Raises ``KeyError``."""
+        variable = self.node.object_dictionary.get_variable(index, subindex)
+        if variable is None:
+            raise KeyError(f"no object 0x{index:04X}:{subindex} in {self.spec.label}")
+        value = variable.decode_raw(self.node.get_data(index, subindex))
+        assert isinstance(value, int)
+        return value
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    def attach(self, network: canopen.Network) -> None:
+        """Join ``network`` (connected) and boot: boot-up message, PRE-OPERATIONAL, SWITCH ON DISABLED."""
+        if self._silent:
+            return  # a silenced drive never boots
+        self._network = network
+        network.add_node(self.node)
+        network.subscribe(0, self._on_nmt)
+        network.subscribe(0x80, self._on_sync)
+        with self._lock:
+            self._state = PowerState.SWITCH_ON_DISABLED  # transition 1: self-test passed
+        self.node.nmt.send_command(0x81)  # reset node: boot-up message
+        self.node.nmt.send_command(0x80)  # enter PRE-OPERATIONAL; starts the heartbeat (0x1017)
+
+    def detach(self) -> None:
+        """Leave the bus: heartbeat stopped, nothing received or sent any more."""
+        self.node.nmt.stop_heartbeat()
+        network, self._network = self._network, None
+        if network is not None and self.spec.node_id in network:
+            consumer = [0x700 + self._consumer_id] if self._consumer_id else []
+            for can_id in (0, 0x80, *self._rpdos, *consumer):
+                self._unsubscribe(network, can_id)
+            del network[self.spec.node_id]
+
+    def silence(self) -> None:
+        """From now on the drive answers nothing and sends nothing, like one without power."""
+        with self._lock:
+            self._silent = True
+        self.detach()
+
+    def inject_fault(self, code: int = EMCY_OVERCURRENT) -> None:
+        """Enter FAULT (motion stops) and send EMCY ``code``, as a drive does when it trips."""
+        with self._lock:
+            self._enter_fault(code)
+
+    # -- motion (the cart's thread) -----------------------------------------------------------------
+
+    def step(self, now: float) -> None:
+        """Advance the simulation to ``now`` (time.monotonic()): heartbeat watchdog, then motion."""
+        with self._lock:
+            dt = 0.0 if self._last_step is None else now - self._last_step
+            self._last_step = now
+            if self._silent:
+                return
+            if (
+                self._consumer_time_s > 0
+                and self._master_seen_at is not None
+                and not self._master_lost
+                and now - self._master_seen_at > self._consumer_time_s
+            ):
+                self._master_lost = True
+                self._on_master_lost()
+            if self._state is not PowerState.OPERATION_ENABLED or self._mode != PROFILE_POSITION:
+                return
+            if self._controlword & _CW_HALT or self._position == self._target:
+                return
+            travel = self._velocity * dt
+            remaining = self._target - self._position
+            if abs(remaining) <= travel:
+                self._position = self._target
+                if self._pending_target is not None:
+                    self._target, self._pending_target = self._pending_target, None
+            else:
+                self._position += math.copysign(travel, remaining)
+
+    # -- CiA 402 ---------------------------------------------------------------------------------------
+
+    def _statusword(self) -> int:
+        word = self._state.value | _SW_REMOTE
+        if self._state in _POWERED:
+            word |= _SW_VOLTAGE_ENABLED
+        if self._position == self._target or self._controlword & _CW_HALT:
+            word |= _SW_TARGET_REACHED
+        if self._setpoint_ack:
+            word |= _SW_SETPOINT_ACK
+        return word
+
+    def _on_controlword(self, controlword: int) -> None:
+        previous, self._controlword = self._controlword, controlword
+        state = self._state
+        if state is PowerState.FAULT:
+            if controlword & _CW_FAULT_RESET and not previous & _CW_FAULT_RESET:
+                self._fault_reset()
+            return
+        if state in (PowerState.NOT_READY_TO_SWITCH_ON, PowerState.FAULT_REACTION_ACTIVE):
+            return
+        if controlword & _CW_FAULT_RESET:
+            return  # a fault reset outside FAULT does nothing
+        command = controlword & 0x0F
+        if command & 0x02 == 0:  # disable voltage (transitions 7, 9, 10, 12)
+            if state is not PowerState.SWITCH_ON_DISABLED:
+                self._state = PowerState.SWITCH_ON_DISABLED
+        elif command & 0x06 == 0x02:  # quick stop (11; 7 and 10 from the states without motion)
+            if state is PowerState.OPERATION_ENABLED:
+                self._quick_stop()
+            elif state in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON):
+                self._state = PowerState.SWITCH_ON_DISABLED
+        elif command & 0x07 == 0x06:  # shutdown (2, 6, 8)
+            if state in (PowerState.SWITCH_ON_DISABLED, PowerState.SWITCHED_ON, PowerState.OPERATION_ENABLED):
+                self._state = PowerState.READY_TO_SWITCH_ON
+        elif command == 0x07:  # switch on (3) / disable operation (5)
+            if state in (PowerState.READY_TO_SWITCH_ON, PowerState.OPERATION_ENABLED):
+                self._state = PowerState.SWITCHED_ON
+        elif command == 0x0F:  # enable operation (4, 3+4, 16)
+            if state in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON, PowerState.QUICK_STOP_ACTIVE):
+                self._enter_operation_enabled()
+            elif state is PowerState.OPERATION_ENABLED:
+                self._profile_position(previous, controlword)
+
+    def _enter_operation_enabled(self) -> None:
+        self._state = PowerState.OPERATION_ENABLED
+        # Enabled means holding the present position until a new set-point arrives.
+        self._target = self._position
+        self._pending_target = None
+        self._setpoint_ack = False
+        self.quick_stopped = False
+        self.quick_stopped_at = None
+
+    def _profile_position(self, previous: int, controlword: int) -> None:
+        if self._mode != PROFILE_POSITION:
+            return
+        if controlword & _CW_NEW_SETPOINT and not previous & _CW_NEW_SETPOINT:
+            base = self._target if controlword & _CW_RELATIVE else 0.0
+            target = base + self._target_register
+            if controlword & _CW_CHANGE_IMMEDIATELY or self._position == self._target:
+                self._target, self._pending_target = target, None
+            else:
+                self._pending_target = target
+            self._setpoint_ack = True
+            self.setpoint_log.append(
+                SetpointRecord(time.monotonic(), self.spec.node_id, round(target), self._rx_timestamp)
+            )
+        elif previous & _CW_NEW_SETPOINT and not controlword & _CW_NEW_SETPOINT:
+            self._setpoint_ack = False
+
+    def _quick_stop(self) -> None:
+        self._target = self._position  # the simulated motor stops at once
+        self._pending_target = None
+        self.quick_stopped = True
+        self.quick_stopped_at = time.monotonic()
+        # 0x605A: 5–8 stay in QUICK STOP ACTIVE (position held); 0–4 go on to SWITCH ON DISABLED.
+        keep = self._quick_stop_option in (5, 6, 7, 8)
+        self._state = PowerState.QUICK_STOP_ACTIVE if keep else PowerState.SWITCH_ON_DISABLED
+
+    def _enter_fault(self, code: int) -> None:
+        self._target = self._position
+        self._pending_target = None
+        self._state = PowerState.FAULT
+        self._error_code = code
+        self._error_register = _error_register(code)
+        if self._network is not None and not self._silent:
+            self.node.emcy.send(code, self._error_register)
+
+    def _fault_reset(self) -> None:
+        self._state = PowerState.SWITCH_ON_DISABLED
+        self._error_code = 0
+        self._error_register = 0
+        if self._network is not None and not self._silent:
+            self.node.emcy.reset()
+
+    def _on_master_lost(self) -> None:
+        if self._network is not None:
+            self.node.emcy.send(EMCY_HEARTBEAT_LOST, _error_register(EMCY_HEARTBEAT_LOST))
+        log.warning("sim: %s lost the master's heartbeat", self.spec.label)
+        option = self._abort_connection_option
+        if option == 1:
+            self._enter_fault(EMCY_HEARTBEAT_LOST)
+        elif option == 2:
+            self._state = PowerState.SWITCH_ON_DISABLED
+        elif option == 3:
+            if self._state is PowerState.OPERATION_ENABLED:
+                self._quick_stop()
+            elif self._state in (PowerState.READY_TO_SWITCH_ON, PowerState.SWITCHED_ON):
+                self._state = PowerState.SWITCH_ON_DISABLED
+
+    # -- object dictionary -------------------------------------------------------------------------
+
+    def _on_read(self, index: int, subindex: int, od: od.ODVariable) -> int | None:
+        with self._lock:
+            match index:
+                case 0x6041:
+                    return self._statusword()
+                case 0x6064:
+                    return round(self._position)
+                case 0x6061:
+                    return self._mode
+                case 0x1001:
+                    return self._error_register
+                case 0x603F:
+                    return self._error_code
+                case _:
+                    return None  # a stored or default value
+
+    def _on_write(self, index: int, subindex: int, od: od.ODVariable, data: bytes) -> None:
+        value = od.decode_raw(data)
+        assert isinstance(value, int)
+        with self._lock:
+            if index == 0x6040:
+                self._on_controlword(value)
+            elif index == 0x607A:
+                self._target_register = value
+            elif index == 0x6060:
+                if value not in (0, PROFILE_POSITION):
+                    raise SdoAbortedError(0x06090030)  # value range of parameter exceeded
+                self._mode = value
+            elif index == 0x6081:
+                self._velocity = float(value)
+            elif index == 0x6007:
+                self._abort_connection_option = value
+            elif index == 0x605A:
+                self._quick_stop_option = value
+            elif index == 0x1016 and subindex == 1:
+                self._configure_consumer(value)
+
+    def _configure_consumer(self, value: int) -> None:
+        network = self._network
+        if network is not None and self._consumer_id:
+            self._unsubscribe(network, 0x700 + self._consumer_id)
+        self._consumer_id = (value >> 16) & 0x7F
+        self._consumer_time_s = (value & 0xFFFF) / 1000.0
+        # CiA 301: monitoring starts with the first heartbeat after (re)configuration.
+        self._master_seen_at = None
+        self._master_lost = False
+        if network is not None and self._consumer_id and self._consumer_time_s:
+            network.subscribe(0x700 + self._consumer_id, self._on_master_heartbeat)
+
+    # -- CAN receive thread ------------------------------------------------------------------------
+
+    def _on_master_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self._silent:
+            return
+        with self._lock:
+            self._master_seen_at = time.monotonic()
+            self._master_lost = False
+
+    def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        # Runs after LocalNode's own NMT handler (subscribed first), which has updated nmt.state.
+        if self._silent or len(data) < 2 or data[1] not in (0, self.node.id):
+            return
+        state = self.node.nmt.state
+        if state == "INITIALISING":  # reset node / reset communication: boot again
+            with self._lock:
+                self._state = PowerState.SWITCH_ON_DISABLED
+                self._pdo_active = False
+            self.node.nmt.send_command(0x81)
+            self.node.nmt.send_command(0x80)
+            return
+        if state == "OPERATIONAL" and not self._pdo_active:
+            self._load_pdos()
+        elif state != "OPERATIONAL":
+            self._pdo_active = False
+
+    def _load_pdos(self) -> None:
+        """Activate the PDOs as configured in 0x1400–0x1A03 (the master wrote them over SDO)."""
+        network = self._network
+        assert network is not None
+        for cob_id in self._rpdos:
+            self._unsubscribe(network, cob_id)
+        rpdos = [p for p in (self._read_pdo(0x1400 + n, 0x1600 + n) for n in range(4)) if p]
+        tpdos = [p for p in (self._read_pdo(0x1800 + n, 0x1A00 + n) for n in range(4)) if p]
+        with self._lock:
+            self._rpdos = {p.cob_id: p for p in rpdos}
+            self._tpdos = tpdos
+            self._sync_count = 0
+            self._pdo_active = True
+        for cob_id in self._rpdos:
+            network.subscribe(cob_id, self._on_rpdo)
+
+    def _read_pdo(self, comm_index: int, map_index: int) -> _Pdo | None:
+        raw = self.read
+        cob_id = raw(comm_index, 1)
+        if cob_id & 1 << 31:
+            return None
+        entries = []
+        for subindex in range(1, raw(map_index, 0) + 1):
+            entry = raw(map_index, subindex)
+            entries.append((entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF))
+        return _Pdo(cob_id & 0x7FF, raw(comm_index, 2), tuple(entries))
+
+    def _on_rpdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        pdo = self._rpdos.get(can_id)
+        if self._silent or not self._pdo_active or pdo is None:
+            return
+        chunks: list[tuple[int, int, bytes]] = []
+        offset = 0
+        for index, subindex, bits in pdo.entries:
+            chunks.append((index, subindex, bytes(data[offset : offset + bits // 8])))
+            offset += bits // 8
+        # The controlword acts on what the other entries carry (the target): write it last.
+        chunks.sort(key=lambda chunk: chunk[0] == 0x6040)
+        with self._lock:
+            self._rx_timestamp = timestamp
+            try:
+                for index, subindex, chunk in chunks:
+                    self.node.set_data(index, subindex, chunk)
+            except SdoAbortedError as exc:
+                log.warning("sim: %s rejected RPDO 0x%03X: %s", self.spec.label, can_id, exc)
+            finally:
+                self._rx_timestamp = None
+
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        network = self._network
+        if self._silent or not self._pdo_active or network is None:
+            return
+        frames = []
+        with self._lock:
+            self._sync_count += 1
+            for pdo in self._tpdos:
+                if 1 <= pdo.transmission_type <= 240 and self._sync_count % pdo.transmission_type == 0:
+                    payload = b"".join(self.node.get_data(i, s)[: bits // 8] for i, s, bits in pdo.entries)
+                    frames.append((pdo.cob_id, payload))
+        for cob_id, payload in frames:
+            network.send_message(cob_id, payload)
+
+    def _unsubscribe(self, network: canopen.Network, can_id: int) -> None:
+        """Drop this drive's callbacks for ``can_id``; other drives on the same id stay subscribed."""
+        for callback in list(network.subscribers.get(can_id, [])):
+            if getattr(callback, "__self__", None) is self:
+                network.unsubscribe(can_id, callback)
+
+
+class SimulatedCart:
+    """The cart's drives (``config.drives``) on one CAN bus, moving in a 1 kHz thread.
+
+    ``bus``: the python-can bus to sit on; by default python-can's ``virtual`` bus named
+    ``config.channel`` (what an in-process master with ``interface = "virtual"`` joins; a master in
+    another process joins through ``sim.can_gateway``). A given bus stays the caller's.
+    """
+
+    def __init__(
+        self,
+        config: CanConfig,
+        bus: can.BusABC | None = None,
+        *,
+        step_period_s: float = 0.001,
+        profile_velocity: int = DEFAULT_PROFILE_VELOCITY,
+    ) -> None:
+        self.config = config
+        self.drives: dict[int, SimulatedDrive] = {
+            spec.node_id: SimulatedDrive(spec, profile_velocity=profile_velocity) for spec in config.drives
+        }
+        self._given_bus = bus
+        self._bus: can.BusABC | None = None
+        self._network: canopen.Network | None = None
+        self._step_period_s = step_period_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        """Join the bus and boot every drive (boot-up, PRE-OPERATIONAL). Raises ``can.CanError``."""
+        from can.interfaces.virtual import VirtualBus
+
+        self._bus = self._given_bus or VirtualBus(channel=self.config.channel)
+        network = canopen.Network(self._bus)
+        network.NOTIFIER_CYCLE = 0.05  # bounds how long stop() waits for the receive thread
+        network.connect()
+        self._network = network
+        for drive in self.drives.values():
+            drive.attach(network)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="sim-drives", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Power the drives off: no more frames, thread stopped, bus released. Idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        for drive in self.drives.values():
+            drive.detach()
+        network, self._network = self._network, None
+        if network is not None and network.notifier is not None:
+            network.notifier.stop(timeout=1.0)
+        bus, self._bus = self._bus, None
+        if bus is not None and bus is not self._given_bus:
+            bus.shutdown()
+
+    def joints(self) -> Joints:
+        """The endoscope's joint angles from the drives' actual positions (what the phantom renders)."""
+        return counts_to_joints({i: d.position_counts for i, d in self.drives.items()}, self.config.drives)
+
+    @property
+    def quick_stopped(self) -> dict[int, bool]:
+        """Per node id: has the drive quick-stopped since it was last enabled."""
+        return {i: d.quick_stopped for i, d in self.drives.items()}
+
+    @property
+    def quick_stop_times(self) -> dict[int, float | None]:
+        """Per node id: time.monotonic() of the drive's quick stop since it was last enabled."""
+        return {i: d.quick_stopped_at for i, d in self.drives.items()}
+
+    @property
+    def setpoint_log(self) -> list[SetpointRecord]:
+        """Every set-point the drives accepted, oldest first."""
+        return sorted((r for d in self.drives.values() for r in d.setpoint_log), key=lambda r: r.received_mono)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._step_period_s):
+            now = time.monotonic()
+            for drive in self.drives.values():
+                drive.step(now)
+
+    def __enter__(self) -> SimulatedCart:
+        self.start()
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()

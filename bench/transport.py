@@ -17,6 +17,7 @@ from websockets.sync.server import serve as ws_serve
 from edge_agent.inference import InferenceClient
 from protos import pb
 from services import keys
+from services.config import ZenohConfig
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
 
@@ -33,19 +34,39 @@ def time_calls(fn: Callable[[], object], count: int, warmup: int = 20) -> list[f
 
 
 class ZenohPair:
-    """Router + server session (a queryable answering a canned Decision) + the edge's InferenceClient."""
+    """A server session (a queryable answering a canned Decision) and the edge's InferenceClient,
+    either both clients of a router (``via_router``, the demo's layout: two hops) or two peers on one
+    direct TCP link (like the websocket baseline's single connection)."""
 
-    def __init__(self, deadline_s: float = 0.25) -> None:
+    def __init__(self, deadline_s: float = 0.25, via_router: bool = True) -> None:
         port = free_port()
-        self.router = open_session(router_config(port))
-        self.server = open_session(client_config(port))
-        self.edge = open_session(client_config(port))
+        self.router: zenoh.Session | None = None
+        if via_router:
+            self.router = open_session(router_config(port))
+            self.server = open_session(client_config(port))
+            self.edge = open_session(client_config(port))
+        else:
+            endpoint = f"tcp/127.0.0.1:{port}"
+            self.server = open_session(ZenohConfig(mode="peer", listen=[endpoint]))
+            self.edge = open_session(ZenohConfig(mode="peer", connect=[endpoint]))
         self.token = self.server.liveliness().declare_token(keys.alive_server("bench"))
-        self.queryable = self.server.declare_queryable(keys.infer("bench"), self._answer, complete=True)
+        # Served like model_server.zenoh_frontend: a thread reading the queryable's FIFO channel.
+        self.queryable = self.server.declare_queryable(keys.infer("bench"), complete=True)
+        self.channel = self.queryable.handler
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
         self.client = InferenceClient(self.edge, "bench", "cart-1", deadline_s)
         end = time.monotonic() + 5
         while not self.client.liveness.alive and time.monotonic() < end:
             time.sleep(0.01)
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                query = self.channel.recv()
+            except zenoh.ZError:
+                return
+            self._answer(query)
 
     @staticmethod
     def _answer(query: zenoh.Query) -> None:
@@ -68,7 +89,8 @@ class ZenohPair:
         self.queryable.undeclare()
         self.token.undeclare()
         for s in (self.edge, self.server, self.router):
-            s.close()
+            if s is not None:
+                s.close()
 
 
 class WebsocketPair:

@@ -159,7 +159,7 @@ class EdgeAgent:
                 state = self.supervisor.state
         if command is not None:
             step = StepRecord(
-                source, state.epoch, state.last_seq, state.stage, command, sent, event, result, frame, jpeg
+                source, state.epoch, max(0, state.last_seq), state.stage, command, sent, event, result, frame, jpeg
             )
             self._notify(step)
         self._publish_state()

@@ -3,9 +3,9 @@ back by the deadline, or a failure with its reason. Never a wait.
 
 Hot-path rules (DESIGN §3, NOTES): the querier uses congestion control DROP, express and real-time
 priority, so the request never blocks behind congested traffic; a query that matches no queryable
-finalises at once with zero replies, which is ``NO_SERVER`` immediately; the deadline is kept on the
-edge's monotonic clock by this module (Zenoh's own query timeout is only the backstop), so the
-supervisor hears of a miss right when it happens. A reply that does not echo the outstanding
+finalises at once with zero replies, which is ``NO_SERVER`` immediately; the querier's timeout is the
+decision deadline, and anything arriving after the deadline on the edge's monotonic clock is late
+whatever Zenoh's timer says. A reply that does not echo the outstanding
 (cart, epoch, seq), that does not parse, or that is not schema-valid is discarded and counted, and the
 client keeps waiting for the right one until the deadline.
 """
@@ -13,7 +13,6 @@ client keeps waiting for the right one until the deadline.
 from __future__ import annotations
 
 import math
-import queue
 import threading
 import time
 from collections import Counter
@@ -26,8 +25,6 @@ from protos import pb
 from services import keys
 from services.domain import Action, Box, FallbackReason, Target
 from services.wire import PB_TO_ACTION, PB_TO_TARGET, box_from_pb
-
-_FINAL = object()  # the query finalised: no more replies will come
 
 # Failures that a reply echoing the outstanding (epoch, seq) reports about that request itself.
 _FINAL_FOR_REQUEST = frozenset(
@@ -54,6 +51,7 @@ class InferenceResult:
     latency_s: float
     discarded: Counter[FallbackReason] = field(default_factory=Counter)
     detail: str = ""
+    started_mono: float = 0.0  # when the request went out, edge monotonic clock
 
 
 class ServerLiveness:
@@ -118,54 +116,57 @@ class InferenceClient:
         self.cart_id = cart_id
         self.deadline_s = deadline_s
         self.liveness = ServerLiveness(session)
-        # Zenoh's timeout is a backstop a little past our own deadline, so the query always finalises.
+        # The query's timeout is the decision deadline: at it Zenoh ends the query with a timeout
+        # reply (measured here: 1.5–2 ms late), which is the deadline miss.
         self._querier = session.declare_querier(
             keys.infer(pool),
             target=zenoh.QueryTarget.BEST_MATCHING,
             # Every reply as it arrives: consolidation would hold replies back until the query ends
             # and merge duplicates, hiding exactly what the client must see and count.
             consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=deadline_s + 0.5,
+            timeout=deadline_s,
             congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
 
     def request(self, observation: pb.Observation) -> InferenceResult:
-        """Blocks at most ``deadline_s``. Never raises for a failed request: the result says why."""
+        """Blocks at most ``deadline_s`` (plus Zenoh's timer, ~2 ms). Never raises for a failed
+        request: the result says why."""
         start = time.monotonic()
         deadline = start + self.deadline_s
         if not self.liveness.alive:
-            return InferenceResult(None, FallbackReason.NO_SERVER, 0.0, detail="no model server is alive")
+            return InferenceResult(
+                None, FallbackReason.NO_SERVER, 0.0, detail="no model server is alive", started_mono=start
+            )
         observation.deadline_s = self.deadline_s
-        replies: queue.SimpleQueue[object] = queue.SimpleQueue()
-        self._querier.get(
-            zenoh.handlers.Callback(replies.put, lambda: replies.put(_FINAL)),
-            payload=observation.SerializeToString(),
-        )
+        # A FIFO channel read in this thread: measured here, about twice as fast as a Python
+        # callback handing replies to a queue (0.27 vs 0.47 ms p50 for a 37 kB frame via a router).
+        replies = self._querier.get(payload=observation.SerializeToString())
         discarded: Counter[FallbackReason] = Counter()
         details: list[str] = []
         count = 0
         while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
             try:
-                item = replies.get(timeout=remaining)
-            except queue.Empty:
-                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
-            if item is _FINAL:
-                reason = FallbackReason.NO_SERVER if count == 0 else FallbackReason.DEADLINE_MISS
+                reply = replies.recv()
+            except zenoh.ZError:  # the query finalised: every matching queryable has answered
                 if count == 0:
                     details.append("no queryable matched the pool")
-                return self._failed(reason, start, discarded, details)
+                    return self._failed(FallbackReason.NO_SERVER, start, discarded, details)
+                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
             count += 1
-            reply: zenoh.Reply = item  # type: ignore[assignment]
+            if time.monotonic() > deadline:
+                # Zenoh's timer fires a little after ours: whatever arrives past the deadline is late.
+                if reply.ok is not None:
+                    discarded[FallbackReason.DEADLINE_MISS] += 1
+                    details.append("reply arrived after the deadline")
+                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
             if reply.ok is None:
                 err = reply.err
                 text = err.payload.to_string() if err is not None else "error reply"
-                reason = FallbackReason.DEADLINE_MISS if "timeout" in text.lower() else FallbackReason.SERVER_ERROR
-                discarded[reason] += 1
+                if "timeout" in text.lower():
+                    return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
+                discarded[FallbackReason.SERVER_ERROR] += 1
                 details.append(text)
                 continue
             try:
@@ -176,7 +177,7 @@ class InferenceClient:
                 continue
             valid, invalid, detail = validate_decision(message, self.cart_id, observation.epoch, observation.seq)
             if valid is not None:
-                return InferenceResult(valid, None, time.monotonic() - start, discarded)
+                return InferenceResult(valid, None, time.monotonic() - start, discarded, started_mono=start)
             assert invalid is not None
             discarded[invalid] += 1
             details.append(detail)
@@ -203,7 +204,7 @@ class InferenceClient:
             ),
             reason,
         )
-        return InferenceResult(None, worst, time.monotonic() - start, discarded, "; ".join(details[-3:]))
+        return InferenceResult(None, worst, time.monotonic() - start, discarded, "; ".join(details[-3:]), start)
 
     def close(self) -> None:
         self._querier.undeclare()

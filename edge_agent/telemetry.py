@@ -27,7 +27,7 @@ def edge_state_message(
         server_alive=server_alive,
         model=model,
         epoch=state.epoch,
-        seq=state.last_seq,
+        seq=max(0, state.last_seq),  # 0 before the first request
         state_mono_ns=time.monotonic_ns(),
         steps=steps,
     )

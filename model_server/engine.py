@@ -1,6 +1,7 @@
 """The engine: one request queue that every front end feeds, micro-batched across carts.
 
-A worker thread takes the oldest request, gathers what else arrives within ``batch_window_s`` (up to
+A worker thread takes the oldest request, gathers what else is already queued or arrives within
+``batch_window_s`` (0 by default: never wait, batches form while the backend is busy; up to
 ``max_batch_size``), answers at once every request whose deadline has already passed
 (``DECISION_DEADLINE_EXCEEDED``, no compute spent), decodes the rest, runs the backend on the batch and
 answers each with a Decision that names the model and carries the server's own timings.
@@ -45,7 +46,7 @@ class Engine:
         server_id: str,
         metrics: ServerMetrics,
         max_batch_size: int = 8,
-        batch_window_s: float = 0.002,
+        batch_window_s: float = 0.0,
     ) -> None:
         self.backend = backend
         self.server_id = server_id

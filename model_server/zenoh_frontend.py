@@ -8,6 +8,7 @@ finalises the query.
 from __future__ import annotations
 
 import logging
+import threading
 
 import zenoh
 from google.protobuf.message import DecodeError
@@ -22,8 +23,25 @@ log = logging.getLogger(__name__)
 class ZenohFrontend:
     def __init__(self, session: zenoh.Session, engine: Engine, pool: str, server_id: str) -> None:
         self.engine = engine
-        self._queryable = session.declare_queryable(keys.infer(pool), self._on_query, complete=True)
+        # Queries are read from Zenoh's FIFO channel by our own thread rather than taken in a Python
+        # callback on Zenoh's runtime thread: measured here, the channel hand-off is about twice as fast.
+        self._queryable = session.declare_queryable(keys.infer(pool), complete=True)
         self._token = session.liveliness().declare_token(keys.alive_server(server_id))
+        # Read from the handler, not the queryable, so that undeclare() can close it under recv().
+        self._channel = self._queryable.handler
+        self._thread = threading.Thread(target=self._receive, name="zenoh-frontend", daemon=True)
+        self._thread.start()
+
+    def _receive(self) -> None:
+        while True:
+            try:
+                query = self._channel.recv()
+            except zenoh.ZError:  # undeclared: the channel is closed
+                return
+            try:
+                self._on_query(query)
+            except Exception:
+                log.exception("could not take a query")
 
     def _on_query(self, query: zenoh.Query) -> None:
         payload = query.payload
@@ -48,3 +66,4 @@ class ZenohFrontend:
     def close(self) -> None:
         self._token.undeclare()
         self._queryable.undeclare()
+        self._thread.join(timeout=2.0)

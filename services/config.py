@@ -119,10 +119,21 @@ class SupervisorConfig:
 class WallDetectorConfig:
     # Run the model-independent wall-contact detector at camera rate.
     enabled: bool = True
-    # Fraction of the frame that must be saturated red tissue for contact.
-    red_fraction: float = 0.80
+    # Fraction of the frame that must be saturated red tissue for contact (tissue over half the lens
+    # already hides the lumen: the paper labels such occluded views wall contact too).
+    red_fraction: float = 0.45
     # Below this variance of the Laplacian the view counts as blurred (pressed against tissue).
     max_sharpness: float = 60.0
+    # Width the frame is downscaled to before the checks, pixels (speed; the decision needs no detail).
+    analysis_width: int = 160
+    # Red-out hues: from red up to this hue (degrees; 40 takes orange and the brown glow of a stone) …
+    warm_hue_max_deg: float = 40.0
+    # … and this far below 360 degrees (magenta-red).
+    red_hue_wrap_deg: float = 20.0
+    # Smallest HSV saturation (0–1) of a red-out pixel: mucosa at a normal distance is paler.
+    min_saturation: float = 0.65
+    # Smallest HSV value (0–1) of a red-out pixel: tissue on the lens is brightly lit.
+    min_value: float = 0.25
 
 
 @dataclass
@@ -166,7 +177,7 @@ class ServerConfig:
     # Largest micro-batch the engine hands the backend at once.
     max_batch_size: int = 8
     # How long the engine waits to fill a batch once a request is queued, seconds.
-    batch_window_s: float = 0.002
+    batch_window_s: float = 0.0
     # HTTP API and /metrics port; 0 turns HTTP off.
     http_port: int = 0
     http_host: str = "127.0.0.1"

@@ -1,0 +1,321 @@
+"""Loop latency benchmark (``make bench``): the edge-added overhead and the safety reaction times.
+
+Measured side by side in one run, on loopback, for 640×480 frames:
+
+1. edge-added overhead per step — JPEG encode + request/reply transport + decision validation + CAN
+   send — over our Zenoh querier and over websockets + msgpack (openpi's policy-server transport),
+   with a server that answers at once (so the server's compute is not in the number);
+2. wall contact → backward set-point accepted by the simulated drive (target ≤ 33 ms, one frame);
+3. deadline miss → fallback set-point accepted by the simulated drive, after the deadline (≤ 5 ms).
+
+Prints a table and writes JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.transport import WebsocketPair, ZenohPair  # noqa: E402
+from edge_agent.camera import CameraSource  # noqa: E402
+from edge_agent.motors import CanopenMotorBus  # noqa: E402
+from protos import pb  # noqa: E402
+from services.codec import encode_jpeg  # noqa: E402
+from services.config import CanConfig, EdgeConfig, load  # noqa: E402
+from services.domain import Joints  # noqa: E402
+from sim.drives import SimulatedCart  # noqa: E402
+
+
+def pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+def summary_ms(values: list[float]) -> dict[str, float]:
+    ms = [v * 1000 for v in values]
+    return {"n": len(ms), "p50_ms": round(pct(ms, 50), 3), "p99_ms": round(pct(ms, 99), 3),
+            "mean_ms": round(statistics.fmean(ms), 3), "max_ms": round(max(ms), 3)}
+
+
+def endoscope_like_frame(seed: int = 0) -> np.ndarray:
+    """A phantom frame when the simulator is importable, else a smooth synthetic one."""
+    try:
+        from sim.phantom import Phantom
+        from services.domain import Stage
+
+        phantom = Phantom(seed)
+        return phantom.render(phantom.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(seed)))
+    except ImportError:
+        import cv2
+
+        rng = np.random.default_rng(seed)
+        small = (rng.random((60, 80, 3)) * 255).astype(np.uint8)
+        return cv2.resize(cv2.GaussianBlur(small, (7, 7), 2), (640, 480))
+
+
+def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
+    """Each transport runs blocks of ``block`` consecutive steps, the blocks alternating, so both see
+    the same machine state while each runs like a cart's steady loop (not interleaved request by
+    request, which would wake the other transport's threads in between)."""
+    frame = endoscope_like_frame()
+    channel = f"bench-{uuid.uuid4().hex}"
+    can_config = CanConfig(channel=channel)
+    cart = SimulatedCart(can_config)
+    cart.start()
+    motors = CanopenMotorBus(can_config)
+    motors.connect()
+    motors.enable()
+    zpair, ppair, wpair = ZenohPair(), ZenohPair(via_router=False), WebsocketPair()
+    names = ("encode", "zenoh_transport", "zenoh_peer_transport", "ws_transport", "can_send", "zenoh_total",
+             "zenoh_peer_total", "ws_total")
+    parts: dict[str, list[float]] = {k: [] for k in names}
+    seq = 0
+
+    def zenoh_step(pair: ZenohPair, transport: str, total: str, keep: bool) -> None:
+        nonlocal seq
+        seq += 1
+        t0 = time.perf_counter()
+        jpeg = encode_jpeg(frame, 85)
+        t1 = time.perf_counter()
+        obs = pb.Observation(cart_id="cart-1", epoch=1, seq=seq, stage=pb.STAGE_ENTRY_NAVIGATION, jpeg=jpeg,
+                             width=640, height=480)
+        result = pair.client.request(obs)  # transport + validation
+        t2 = time.perf_counter()
+        assert result.decision is not None, result.failure
+        motors.send_setpoint(Joints(0.01 * (seq % 2), 0.0, 0.0))
+        t3 = time.perf_counter()
+        if keep:
+            parts["encode"].append(t1 - t0)
+            parts[transport].append(t2 - t1)
+            parts["can_send"].append(t3 - t2)
+            parts[total].append(t3 - t0)
+
+    def ws_step(keep: bool) -> None:
+        nonlocal seq
+        seq += 1
+        t0 = time.perf_counter()
+        jpeg = encode_jpeg(frame, 85)
+        t1 = time.perf_counter()
+        reply = wpair.request(jpeg, seq)
+        bbox = reply["bbox"]
+        assert reply["seq"] == seq and reply["action"] == "forward" and isinstance(bbox, list) and len(bbox) == 4
+        t2 = time.perf_counter()
+        motors.send_setpoint(Joints(0.01 * (seq % 2), 0.0, 0.0))
+        t3 = time.perf_counter()
+        if keep:
+            parts["ws_transport"].append(t2 - t1)
+            parts["ws_total"].append(t3 - t0)
+
+    try:
+        rounds = max(1, count // block) + 2
+        for r in range(rounds):
+            keep = r >= 2  # two rounds of warm-up
+            for _ in range(block):
+                zenoh_step(zpair, "zenoh_transport", "zenoh_total", keep)
+            for _ in range(block):
+                zenoh_step(ppair, "zenoh_peer_transport", "zenoh_peer_total", keep)
+            for _ in range(block):
+                ws_step(keep)
+    finally:
+        zpair.close()
+        ppair.close()
+        wpair.close()
+        motors.close()
+        cart.stop()
+    return {k: summary_ms(v) for k, v in parts.items()} | {"jpeg_bytes": len(encode_jpeg(frame, 85))}
+
+
+class ToggleCamera(CameraSource):
+    """Normal frames, and contact frames while ``contact`` is set (the reaction test's stimulus)."""
+
+    def __init__(self, normal: np.ndarray, contact: np.ndarray, fps: float = 30.0) -> None:
+        super().__init__(fps)
+        self.normal, self.contact_image = normal, contact
+        self.contact = False
+
+    def _open(self) -> None:
+        pass
+
+    def _grab(self) -> np.ndarray:
+        return self.contact_image if self.contact else self.normal
+
+
+def contact_frame(seed: int = 0) -> np.ndarray:
+    """A wall-contact frame: from the phantom when it can make one, else a red-out."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    red = np.zeros((480, 640, 3), np.uint8)
+    red[..., 2] = 170 + (rng.random((480, 640)) * 30).astype(np.uint8)
+    red[..., 1] = 40
+    red[..., 0] = 30
+    return cv2.GaussianBlur(red, (31, 31), 12)
+
+
+def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz: float) -> Any:
+    from edge_agent.agent import EdgeAgent
+    from edge_agent.supervisor import Supervisor
+    from services.processes import free_port
+    from services.zenoh_session import client_config, open_session, router_config
+    from tests.sim_harness import ScriptedServer
+
+    port = free_port()
+    router = open_session(router_config(port))
+    server_session = open_session(client_config(port))
+    server = ScriptedServer(server_session, server_script)
+    config: EdgeConfig = load(None, EdgeConfig, {
+        "cart_id": "bench", "zenoh.mode": "client", "zenoh.connect": [f"tcp/127.0.0.1:{port}"],
+        "can.channel": f"bench-{uuid.uuid4().hex}", "metrics_port": 0, "step_hz": step_hz,
+        "decision_deadline_s": deadline_s, "supervisor.max_fallback_steps": 100000,
+        "supervisor.max_fallback_retreat_rad": 1e9, "kinematics.theta_z_min_rad": -1e6,
+    })
+    cart = SimulatedCart(config.can)
+    cart.start()
+    session = open_session(config.zenoh)
+    agent = EdgeAgent(config, session, camera, CanopenMotorBus(config.can), Supervisor.from_config(config))
+    agent.start()
+
+    def close() -> None:
+        agent.close()
+        session.close()
+        cart.stop()
+        server.close()
+        server_session.close()
+        router.close()
+
+    return agent, cart, close
+
+
+def _enable(agent: Any) -> None:
+    from edge_agent.supervisor import Control, StageChanged
+    from services.domain import ControlCommand, Stage
+
+    end = time.monotonic() + 5
+    while not agent._client.liveness.alive and time.monotonic() < end:
+        time.sleep(0.01)
+    agent._act(StageChanged(Stage.ENTRY_NAVIGATION), "operator")
+    agent._act(Control(ControlCommand.ENABLE), "operator")
+    assert agent.supervisor.state.mode.value == "autonomous", agent.supervisor.state.refused
+
+
+class _Records:
+    def __init__(self) -> None:
+        self.records: list[Any] = []
+
+    def on_step(self, record: Any) -> None:
+        self.records.append(record)
+
+
+def bench_wall_contact(trials: int) -> dict[str, Any]:
+    from tests.sim_harness import decision
+
+    camera = ToggleCamera(endoscope_like_frame(), contact_frame())
+    # The model says "stop" (no motion) and is slow: only the local detector can react in time.
+    agent, cart, close = _agent(lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP).SerializeToString())],
+                                camera, 0.2, 2.0)
+    recorder = _Records()
+    agent.subscribers.append(recorder)
+    reactions: list[float] = []
+    try:
+        _enable(agent)
+        for _ in range(trials):
+            time.sleep(0.15)
+            seen = len(recorder.records)
+            camera.contact = True
+            end = time.monotonic() + 1.0
+            record = None
+            while record is None and time.monotonic() < end:
+                record = next((r for r in recorder.records[seen:] if r.source == "wall_contact"
+                               and r.command.kind.value == "move"), None)
+                time.sleep(0.0005)
+            camera.contact = False
+            if record is None or record.frame is None:
+                continue
+            time.sleep(0.05)
+            accepted = next((p.received_mono for p in cart.setpoint_log
+                             if p.node_id == 3 and p.received_mono >= record.sent_mono - 0.001), None)
+            if accepted is not None:
+                reactions.append(accepted - record.frame.captured_mono)
+            time.sleep(0.1)
+    finally:
+        close()
+    return summary_ms(reactions) | {"target_ms": 33.0, "trials": trials}
+
+
+def bench_deadline_miss(trials: int, deadline_s: float = 0.1) -> dict[str, Any]:
+    from edge_agent.records import StepRecord
+
+    camera = ToggleCamera(endoscope_like_frame(), contact_frame())
+    agent, cart, close = _agent(lambda obs, n: [], camera, deadline_s, 5.0)  # a server that never answers
+    recorder = _Records()
+    agent.subscribers.append(recorder)
+    records: list[StepRecord] = recorder.records
+    try:
+        _enable(agent)
+        end = time.monotonic() + trials / 5.0 + 5
+        while sum(1 for r in records if r.result is not None) < trials and time.monotonic() < end:
+            time.sleep(0.01)
+    finally:
+        close()
+    after: list[float] = []
+    log = cart.setpoint_log
+    for r in records:
+        if r.result is None or r.result.failure is None:
+            continue
+        due = r.result.started_mono + deadline_s
+        accepted = next((s.received_mono for s in log if s.node_id == 3 and s.received_mono >= r.sent_mono - 0.001),
+                        None)
+        if accepted is not None:
+            after.append(accepted - due)
+    return summary_ms(after) | {"target_ms": 5.0, "deadline_ms": deadline_s * 1000}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--count", type=int, default=500, help="requests per transport")
+    parser.add_argument("--trials", type=int, default=30, help="wall-contact and deadline-miss trials")
+    parser.add_argument("--out", type=Path, default=Path("artifacts/bench/loop_latency.json"))
+    args = parser.parse_args()
+    results: dict[str, Any] = {"machine": platform.platform(), "python": platform.python_version()}
+    results["overhead"] = bench_overhead(args.count)
+    results["wall_contact_to_backward"] = bench_wall_contact(args.trials)
+    results["deadline_miss_to_fallback"] = bench_deadline_miss(args.trials)
+    o = results["overhead"]
+    print(f"{'measure':<44}{'p50 ms':>10}{'p99 ms':>10}{'target':>14}")
+    rows = [
+        ("JPEG encode 640×480", o["encode"], ""),
+        ("transport: Zenoh querier via a router", o["zenoh_transport"], ""),
+        ("transport: Zenoh querier peer to peer", o["zenoh_peer_transport"], ""),
+        ("transport: websockets + msgpack", o["ws_transport"], ""),
+        ("CAN send (4 RPDOs)", o["can_send"], ""),
+        ("edge-added overhead, Zenoh via a router", o["zenoh_total"], "p99 ≤ 2"),
+        ("edge-added overhead, Zenoh peer to peer", o["zenoh_peer_total"], "p99 ≤ 2"),
+        ("edge-added overhead, websockets + msgpack", o["ws_total"], "(baseline)"),
+        ("wall contact → backward accepted by drive", results["wall_contact_to_backward"], "≤ 33"),
+        ("deadline miss → fallback accepted (after dl)", results["deadline_miss_to_fallback"], "≤ 5"),
+    ]
+    for name, stats, target in rows:
+        print(f"{name:<44}{stats['p50_ms']:>10.3f}{stats['p99_ms']:>10.3f}{target:>14}")
+    for name in ("zenoh_transport", "zenoh_peer_transport"):
+        ratio = o[name]["p99_ms"] / o["ws_transport"]["p99_ms"]
+        results[f"{name}_over_ws_p99"] = round(ratio, 3)
+        print(f"{name} / websockets transport, p99 ratio: {ratio:.2f} (≤ 1: ours is no worse)")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""Shades the ray-cast phantom (sim.raycast) the way an endoscope sees it.
+
+The only light is the LED at the lens: irradiance ∝ cos^k(field angle) / distance², so the far
+lumen is dark and near tissue bright. Mucosa is Lambertian with procedural, tileable textures
+(mottling, vessels, a fine height field for bump mapping), duodenal circular folds, and wet Blinn
+highlights (light and eye coincide, so a highlight is where the surface faces the tip). An auto
+exposure maps the 97th percentile of radiance to a fixed level, a filmic shoulder and a 2.2 gamma
+make the picture. Tissue nearer than a few millimetres is out of focus and, nearer still,
+"red-out": light passing through tissue pressed on the lens floods the view red (a stone on the lens
+glows brown). A camera pressed into tissue sees only that glow.
+
+Colour is albedo × tone(irradiance) with tone ≤ 1: a tissue's hue does not change with brightness,
+as on a real scope, which keeps the pixel detectors' colour tests meaningful from dark to bright.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim.anatomy import Anatomy, Pose, Region, ScopeConfig
+from sim.raycast import F32, Hits, Kind, RayCaster
+
+
+@dataclass(frozen=True, slots=True)
+class RenderConfig:
+    # Internal render resolution; the image is upscaled to the output size (the optics are soft).
+    width: int = 320
+    height: int = 240
+    # Output image size (the paper's 640×480).
+    out_width: int = 640
+    out_height: int = 480
+    # Rays travelling farther than this are unlit, mm.
+    far_mm: float = 150.0
+    # Tissue nearer than red_out_far_mm starts to turn red-out; nearer than red_out_near_mm it is.
+    red_out_far_mm: float = 2.6
+    red_out_near_mm: float = 1.3
+    # Near limit of the depth of field, mm: nearer tissue is progressively blurred.
+    focus_near_mm: float = 4.5
+    # Auto exposure maps the 97th percentile of radiance to this value before the tone curve.
+    exposure_target: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class Rendering:
+    """An image and the per-pixel facts the ground truth is made from (at the render resolution)."""
+
+    image: np.ndarray  # out_height × out_width × 3 uint8 BGR
+    kind: np.ndarray  # height × width uint8 (Kind)
+    depth: np.ndarray  # height × width float32, mm along the ray (0 inside tissue)
+    value: np.ndarray  # height × width float32 in [0, 1]: noise- and texture-free display brightness
+    through_orifice: np.ndarray  # height × width bool: the ray entered the duct through the orifice
+    region: Region
+
+
+# Per-Kind tables (index = Kind): linear RGB albedo and material parameters.
+_ALBEDO = np.array(
+    [
+        [0.0, 0.0, 0.0],
+        [0.80, 0.34, 0.25],  # duodenal mucosa: orange-red
+        [0.84, 0.42, 0.47],  # papilla: pink
+        [0.82, 0.43, 0.41],  # bile duct: pale pink
+        [0.0, 0.0, 0.0],
+        [0.52, 0.32, 0.09],  # calculus: yellow-brown
+        [0.0, 0.0, 0.0],
+    ],
+    dtype=F32,
+)
+_VESSEL_TINT = (0.45, 0.72, 0.62)  # how much a vessel darkens R, G, B: red vessels
+_VESSELS = np.array([0, 0.8, 0.6, 0.9, 0, 0.25, 0], F32)  # on the stone: dark cracks
+_MOTTLE = np.array([0, 0.12, 0.16, 0.10, 0, 0.5, 0], F32)
+_BUMP = np.array([0, 0.35, 0.30, 0.30, 0, 0.6, 0], F32)
+_SPECULAR = np.array([0, 0.4, 0.8, 0.9, 0, 0.35, 0], F32)
+_FOLDS = np.array([0, 1.0, 0, 0, 0, 0, 0], F32)
+_RED_OUT = (0.74, 0.03, 0.006)  # linear RGB of tissue pressed on the lens
+_STONE_OUT = (0.50, 0.20, 0.03)  # … and of the calculus
+_TEXELS_PER_MM = 16.0
+_TEXTURE = 512  # texels: a 32 mm period
+
+
+class Renderer:
+    """Renders one ``Anatomy``; construction builds its textures and ray table (~50 ms)."""
+
+    def __init__(self, anatomy: Anatomy, scope: ScopeConfig, config: RenderConfig = RenderConfig()) -> None:
+        self.anatomy, self.scope, self.config = anatomy, scope, config
+        w, h = config.width, config.height
+        focal = scope.focal_px * w / 640.0
+        xs, ys = np.meshgrid(np.arange(w) + 0.5 - w / 2.0, np.arange(h) + 0.5 - h / 2.0)
+        radius = np.hypot(xs, ys)
+        angle = radius / focal  # equidistant fisheye: image radius = f × field angle
+        scale = np.sin(angle) / radius
+        self._rays = np.stack([xs * scale, ys * scale, np.cos(angle)]).reshape(3, -1).astype(F32)
+        self._profile = (np.cos(angle).reshape(-1) ** anatomy.light_falloff * anatomy.light_power).astype(F32)
+        self._pixel_mm = F32(1.0 / focal)  # tissue per pixel per mm of distance
+        self._texture = _make_texture(np.random.default_rng(anatomy.texture_seed))
+        self._lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0 + 0.5).astype(np.uint8)
+        self._albedo = [(_ALBEDO[:, c] * anatomy.colour_jitter[c]).astype(F32) for c in range(3)]
+        self._caster = RayCaster(anatomy, config.far_mm)
+        blotches = cv2.resize(np.random.default_rng(anatomy.texture_seed + 1).random((6, 8)).astype(F32), (w, h),
+                              interpolation=cv2.INTER_CUBIC)
+        self._blotches = np.clip(0.82 + 0.25 * blotches, 0.0, 1.0)
+        self._mucosa = tuple(float(c) for c in _ALBEDO[Kind.DUODENUM] * anatomy.colour_jitter)
+
+    def render(self, pose: Pose) -> Rendering:
+        cfg = self.config
+        shape = (cfg.height, cfg.width)
+        region, segment = self.anatomy.locate(pose, self.scope.tip_radius_mm)
+        if region is Region.TISSUE:
+            return self._pressed_into_tissue(pose)
+        world = pose.rotation.astype(F32) @ self._rays
+        d = (world[0], world[1], world[2])
+        hits = self._caster.cast(pose.position, d, region, segment)
+        reference = self._caster.axes[max(segment, 0)] if region is Region.DUCT else self.anatomy.approach
+        image, value = self._shade(pose.position, d, hits, reference)
+        return Rendering(image, hits.kind.reshape(shape), hits.t.reshape(shape), value.reshape(shape),
+                         hits.through_orifice.reshape(shape), region)
+
+    def _shade(self, origin: np.ndarray, d: tuple[np.ndarray, ...], hits: Hits,
+               duct_axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cfg, a = self.config, self.anatomy
+        kind, t = hits.kind, hits.t
+        mottle, vessel, hu, hv = self._sample(hits.u, hits.v)
+        # Fine detail fades where a pixel covers more tissue than the detail is wide (no aliasing).
+        footprint = t * self._pixel_mm
+        detail = np.clip(1.6 - footprint * 5.0, 0.0, 1.0)
+        # Circular folds: a ridge profile along the duodenum's axis, coming and going around it.
+        folds = _FOLDS[kind] * np.clip(2.0 - footprint * 3.0, 0.0, 1.0)
+        folds *= 0.5 + 0.5 * np.sin(hits.v * 0.23 + 1.7 * np.sin(hits.u * 0.09))
+        phase = F32(2.0 * np.pi / a.fold_spacing) * hits.u + 0.9 * np.sin(hits.v * 0.11) + 0.5 * mottle
+        dx, dy, dz = d
+        nx, ny, nz = hits.nx, hits.ny, hits.nz
+        n_dot_v0 = np.clip(-(nx * dx + ny * dy + nz * dz), 0.0, 1.0)
+        # Bumps fade at grazing angles, where they would only speckle the silhouette.
+        bump = _BUMP[kind] * detail * np.minimum(n_dot_v0 * 4.0, 1.0)
+        hu = hu * bump + folds * (0.75 * np.cos(phase))
+        hv = hv * bump
+        occlusion = 1.0 - folds * 0.12 * (1.0 - np.sin(phase))
+        # Bump mapping in a tangent frame: tangent = the tube's axis (x for the duodenum and the
+        # papilla, the duct's local axis, the stone's first axis) made orthogonal to the normal.
+        ref = np.array([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], duct_axis, [1.0, 0, 0],
+                        self.anatomy.calculus_rotation[:, 0], [1.0, 0, 0]], F32)
+        rx, ry, rz = ref[kind, 0], ref[kind, 1], ref[kind, 2]
+        rn = rx * nx + ry * ny + rz * nz
+        tx, ty, tz = rx - rn * nx, ry - rn * ny, rz - rn * nz
+        bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
+        mx, my, mz = nx - hu * tx - hv * bx, ny - hu * ty - hv * by, nz - hu * tz - hv * bz
+        n_dot_v = np.clip(-(mx * dx + my * dy + mz * dz) / np.sqrt(mx * mx + my * my + mz * mz + 1e-12), 0.0, 1.0)
+        lit = kind != Kind.NOTHING
+        irradiance = np.where(lit, self._profile / (t * t + 1.0), F32(0.0))
+        diffuse = irradiance * n_dot_v
+        base = [table[kind] for table in self._albedo]
+        level = float(np.percentile((diffuse * base[0])[::7], 97.0))
+        # Auto exposure, bounded so that a view into nothing stays dark instead of amplifying noise.
+        exposure = F32(min(cfg.exposure_target / max(level, 1e-6), 4000.0))
+        shade = (1.0 - np.exp(-exposure * diffuse)) * occlusion
+        tone0 = 1.0 - np.exp(-exposure * irradiance * n_dot_v0)
+        value = self._lut[(np.maximum(np.maximum(base[0], base[1]), base[2]) * tone0 * 4095.0).astype(np.int32)]
+        texture = (1.0 + _MOTTLE[kind] * mottle) * shade
+        vessels = _VESSELS[kind] * vessel * detail
+        albedo = [base[c] * texture * (1.0 - vessels * _VESSEL_TINT[c]) for c in range(3)]
+        cap = np.flatnonzero(kind == Kind.PAPILLA)
+        if cap.size:
+            self._papilla(origin, d, t, cap, albedo, shade[cap])
+        # The duct's first millimetres run through the papilla: its pink lines the channel.
+        channel = np.flatnonzero((kind == Kind.DUCT) & (hits.u < 6.0))
+        if channel.size:
+            pink = 1.0 - _smoothstep(2.0, 6.0, hits.u[channel])
+            for c in range(3):
+                ratio = float(self._albedo[c][Kind.PAPILLA] / self._albedo[c][Kind.DUCT])
+                albedo[c][channel] *= 1.0 + pink * (ratio - 1.0)
+        n2 = n_dot_v * n_dot_v
+        n8 = (n2 * n2) * (n2 * n2)
+        n32 = (n8 * n8) * (n8 * n8)  # (n·v)^32: Blinn with the light at the eye (half vector = view)
+        wet = np.clip(0.35 + 1.4 * mottle, 0.0, 1.0)
+        specular = (0.9 * a.specular * exposure) * _SPECULAR[kind] * wet * n32 * irradiance
+        linear = [albedo[c] + specular for c in range(3)]
+        # Near field: tissue on the lens glows red (light through it; brown for the stone).
+        if float(t.min()) < cfg.red_out_far_mm:
+            red = _smoothstep(cfg.red_out_far_mm, cfg.red_out_near_mm, t)
+            stone = kind == Kind.CALCULUS
+            glow = 0.8 + 0.2 * mottle
+            for c in range(3):
+                linear[c] += red * (np.where(stone, F32(_STONE_OUT[c]), F32(_RED_OUT[c])) * glow - linear[c])
+        shape = (cfg.height, cfg.width)
+        image = cv2.merge([self._lut[(np.clip(linear[c], 0.0, 1.0) * 4095.0).astype(np.int32)].reshape(shape)
+                           for c in (2, 1, 0)])  # BGR
+        if float(t.min()) < cfg.focus_near_mm:
+            blur = _smoothstep(cfg.focus_near_mm, 1.5, t).reshape(shape)
+            image = cv2.blendLinear(cv2.GaussianBlur(image, (0, 0), sigmaX=2.5), image, blur, 1.0 - blur)
+        image = cv2.resize(image, (cfg.out_width, cfg.out_height), interpolation=cv2.INTER_LINEAR)
+        return image, value.astype(F32) * F32(1.0 / 255.0)
+
+    def _papilla(self, origin: np.ndarray, d: tuple[np.ndarray, ...], t: np.ndarray, cap: np.ndarray,
+                 albedo: list[np.ndarray], shade: np.ndarray) -> None:
+        """The papilla's pink fades into the mucosa at its base; the orifice has a redder rim."""
+        a = self.anatomy
+        tc = t[cap]
+        p = [float(origin[i]) + tc * d[i][cap] for i in range(3)]
+        rho = np.hypot(p[0] - float(a.papilla_centre[0]), p[1] - float(a.papilla_centre[1]))
+        blend = _smoothstep(0.85 * a.papilla_base_radius, a.papilla_base_radius, rho)
+        q = [p[i] - float(a.orifice[i]) for i in range(3)]
+        along = q[0] * float(a.approach[0]) + q[1] * float(a.approach[1]) + q[2] * float(a.approach[2])
+        lateral = np.sqrt(np.maximum(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] - along * along, 0.0))
+        rim = _smoothstep(1.8 * a.orifice_radius, a.orifice_radius, lateral)
+        for c, darken in enumerate((0.35, 0.6, 0.55)):
+            pink = albedo[c][cap]
+            albedo[c][cap] = (pink + blend * (self._mucosa[c] * shade - pink)) * (1.0 - rim * darken)
+
+    def _pressed_into_tissue(self, pose: Pose) -> Rendering:
+        cfg = self.config
+        shape = (cfg.height, cfg.width)
+        stone = self.anatomy.stone_clearance(pose.position) < self.scope.tip_radius_mm
+        colour = np.array((_STONE_OUT if stone else _RED_OUT)[::-1], F32) ** (1 / 2.2)
+        # Light scattered through what is on the lens: a smooth, blotchy glow, brighter in the middle.
+        falloff = (0.7 + 0.3 * self._profile / self._profile.max()).reshape(shape) * self._blotches
+        small = np.clip(colour * falloff[..., None], 0.0, 1.0)
+        image = cv2.resize((small * 255.0 + 0.5).astype(np.uint8), (cfg.out_width, cfg.out_height))
+        return Rendering(image, np.full(shape, Kind.TISSUE, np.uint8), np.zeros(shape, F32),
+                         np.zeros(shape, F32), np.zeros(shape, bool), Region.TISSUE)
+
+    def _sample(self, u: np.ndarray, v: np.ndarray) -> list[np.ndarray]:
+        """Bilinear lookup of the 4-channel texture at surface coordinates (mm): 4 arrays."""
+        cfg = self.config
+        mx = np.mod(u * F32(_TEXELS_PER_MM), F32(_TEXTURE)).reshape(cfg.height, cfg.width)
+        my = np.mod(v * F32(_TEXELS_PER_MM), F32(_TEXTURE)).reshape(cfg.height, cfg.width)
+        out = cv2.remap(self._texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return [c.reshape(-1) for c in cv2.split(out)]
+
+
+def _smoothstep(edge0: float, edge1: float, x: np.ndarray) -> np.ndarray:
+    s = np.clip((x - F32(edge0)) * F32(1.0 / (edge1 - edge0)), 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def _band_noise(rng: np.random.Generator, size: int, low_mm: float, high_mm: float, slope: float) -> np.ndarray:
+    """Tileable noise with wavelengths between ``high_mm`` and ``low_mm``, unit variance."""
+    f = np.fft.fftfreq(size) * _TEXELS_PER_MM  # cycles per mm
+    fr = np.hypot(*np.meshgrid(f, f))
+    band = (fr >= 1.0 / low_mm) & (fr <= 1.0 / high_mm)
+    spectrum = np.where(band, 1.0 / np.maximum(fr, 1e-6) ** slope, 0.0)
+    noise = np.fft.ifft2(np.fft.fft2(rng.normal(size=(size, size))) * spectrum).real
+    return (noise - noise.mean()) / (noise.std() + 1e-9)
+
+
+def _make_texture(rng: np.random.Generator) -> np.ndarray:
+    """Tileable channels: mottling, vessels, height gradient (d/du, d/dv); padded by one texel."""
+    size = _TEXTURE
+    # Broad bands on purpose: narrow-band noise looks like a labyrinth of stripes.
+    mottle = 0.7 * _band_noise(rng, size, 12.0, 0.8, 1.2) + 0.3 * _band_noise(rng, size, 3.0, 0.2, 0.8)
+    # Vessels: thin lines along the zero crossings of smooth noise, patchy, two calibres.
+    big = np.exp(-((_band_noise(rng, size, 10.0, 2.5, 1.0) / 0.09) ** 2))
+    small = np.exp(-((_band_noise(rng, size, 3.0, 0.8, 1.0) / 0.12) ** 2))
+    patch = np.clip(_band_noise(rng, size, 16.0, 4.0, 1.0) * 0.6 + 0.4, 0.0, 1.0)
+    vessels = np.clip(big * 0.9 + small * 0.5 * patch, 0.0, 1.0)
+    height = 0.05 * (0.6 * _band_noise(rng, size, 2.0, 0.25, 1.2) + 0.4 * _band_noise(rng, size, 8.0, 1.0, 1.2))
+    du = (np.roll(height, -1, axis=1) - np.roll(height, 1, axis=1)) * (_TEXELS_PER_MM / 2.0)
+    dv = (np.roll(height, -1, axis=0) - np.roll(height, 1, axis=0)) * (_TEXELS_PER_MM / 2.0)
+    tex = np.stack([np.clip(mottle / 2.5, -1.0, 1.0), vessels, du, dv], axis=-1).astype(F32)
+    return np.pad(tex, ((0, 1), (0, 1), (0, 0)), mode="wrap")

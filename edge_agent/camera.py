@@ -98,6 +98,19 @@ class CameraSource(ABC):
             self._thread = None
         self._close()
 
+    def wait_first_frame(self, timeout_s: float) -> Frame:
+        """Block until the first frame arrives. Raises ``CameraUnavailableError`` after ``timeout_s``."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._lock:
+                frame = self._latest
+            if frame is not None:
+                return frame
+            if self.error is not None:
+                raise CameraUnavailableError(f"camera failed before its first frame: {self.error}") from self.error
+            time.sleep(0.005)
+        raise CameraUnavailableError(f"no frame within {timeout_s:.1f} s of starting: check the camera")
+
     def read_latest(self, max_age_s: float) -> Frame:
         """The newest frame. Raises ``CameraStaleError`` if it is older than ``max_age_s``."""
         with self._lock:

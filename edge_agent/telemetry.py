@@ -39,7 +39,8 @@ def executed_message(cart_id: str, record: StepRecord) -> pb.ExecutedDecision:
         cart_id=cart_id,
         epoch=record.epoch,
         seq=record.seq,
-        executed_action=action_to_pb(command.action if command.kind is CommandKind.MOVE else None),
+        # MOVE carries the action sent; HOLD carries STOP when the model said stop, else nothing.
+        executed_action=action_to_pb(command.action),
         reason=reason_to_pb(command.reason),
         requested=joints_to_pb(command.requested),
         sent=joints_to_pb(command.target),

@@ -68,6 +68,8 @@ class CameraConfig:
     height: int = 480
     # A frame older than this (edge monotonic clock) is stale: the supervisor holds and faults.
     max_frame_age_s: float = 0.2
+    # How long the edge waits at start for the camera's first frame before refusing to start.
+    first_frame_timeout_s: float = 10.0
 
 
 @dataclass

@@ -48,13 +48,15 @@ class DemoOptions:
     edge_args: list[str] = field(default_factory=list)
 
 
-def stage_succeeded(stage: Stage, truth: pb.SimTruth) -> bool:
-    """The paper's success criteria per task, on the phantom's ground truth."""
+def stage_succeeded(stage: Stage, truth: pb.SimTruth, last_action: int = pb.ACTION_UNSPECIFIED) -> bool:
+    """The paper's success criteria per task, on the phantom's ground truth. Calculus localisation
+    "aligns the visual axis with the calculus and halts in close proximity": centred and close per
+    the ground truth, and the edge has executed the model's stop."""
     if stage is Stage.ENTRY_NAVIGATION:
         return truth.entry_reached
     if stage is Stage.LUMEN_TRAVERSAL:
         return truth.calculus_discovered
-    return truth.calculus_centred
+    return truth.calculus_centred and last_action == pb.ACTION_STOP
 
 
 class _Watcher:
@@ -250,7 +252,8 @@ def _run_stage(link: CartLink, watcher: _Watcher, stage: Stage, options: DemoOpt
             if len(watcher.executed) != seen:
                 seen = len(watcher.executed)
                 last_progress = time.monotonic()
-            if truth is not None and stage_succeeded(stage, truth):
+            last = watcher.executed[-1].executed_action if len(watcher.executed) > start else pb.ACTION_UNSPECIFIED
+            if truth is not None and stage_succeeded(stage, truth, last):
                 return True, ""
             state = link.state
             if state is not None and state.mode == pb.MODE_FAULT:

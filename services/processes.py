@@ -41,6 +41,9 @@ class ProcessGroup:
     def __init__(self, log_dir: Path | None = None) -> None:
         self.log_dir = log_dir
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            (log_dir / "pids").write_text("")
         self._logs: list[IO[bytes]] = []
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
@@ -60,6 +63,10 @@ class ProcessGroup:
             env=env,
         )
         self.procs[name] = proc
+        if self.log_dir is not None:
+            # Which processes are ours, for an operator (and the tests) to check nothing is left.
+            with open(self.log_dir / "pids", "a") as pids:
+                pids.write(f"{name} {proc.pid}\n")
         return proc
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:

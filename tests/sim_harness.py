@@ -107,8 +107,17 @@ def roller_targets(cart: Any, since: float, node_id: int = 3) -> list[int]:
     return [r.target_counts for r in cart.setpoint_log if r.node_id == node_id and r.received_mono >= since]
 
 
-def bend_targets(cart: Any, since: float) -> list[tuple[int, int]]:
-    return [(r.node_id, r.target_counts) for r in cart.setpoint_log if r.node_id in (1, 2) and r.received_mono >= since]
+def bends_changed(cart: Any, since: float) -> list[tuple[int, int]]:
+    """Bend set-points after ``since`` that differ from the bend knobs' previous set-point."""
+    last: dict[int, int] = {}
+    changed = []
+    for r in cart.setpoint_log:
+        if r.node_id not in (1, 2):
+            continue
+        if r.received_mono >= since and r.node_id in last and r.target_counts != last[r.node_id]:
+            changed.append((r.node_id, r.target_counts))
+        last[r.node_id] = r.target_counts
+    return changed
 
 
 class ScriptedServer:

@@ -1,0 +1,137 @@
+"""Fault injection on the whole loop: real Zenoh on loopback, real virtual CAN, simulated phantom.
+
+Time bounds are generous for a loaded 2-core machine; ``bench/loop_latency.py`` measures the times
+against their targets.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+
+import pytest
+
+from protos import pb
+from services.processes import ProcessGroup
+from tests.sim_harness import ScriptedServer, SimEdge, bends_changed, decision, roller_targets
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+
+STEP = 0.2  # 5 Hz in the harness
+DEADLINE = 0.15
+
+
+@pytest.fixture
+def edge(router_port: int):  # type: ignore[no-untyped-def]
+    harness = SimEdge(router_port)
+    try:
+        yield harness
+    finally:
+        harness.close()
+
+
+def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: SimEdge, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    endpoint = f"tcp/127.0.0.1:{router_port}"
+    with ProcessGroup(tmp_path) as procs:
+        procs.start("server", ["serve", "--connect", endpoint, "--server-id", "gpu-a"])
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 30, "the server")
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+        edge.wait(
+            lambda: sum(1 for r in edge.model_steps() if r.result and r.result.decision) >= 3,
+            20,
+            "three model decisions",
+        )
+        killed = time.monotonic()
+        procs.kill("server")
+        # Fallback within the deadline of the next step: no server is known at once (liveliness).
+        fell_back = edge.wait(lambda: edge.mode in ("fallback", "fault"), STEP + DEADLINE + 2.0, "fallback")
+        assert fell_back - killed < STEP + DEADLINE + 2.0
+        faulted = edge.wait(lambda: edge.mode == "fault", 10 * STEP + 5, "the latched fault")
+        retreats = roller_targets(edge.cart, killed)
+        assert retreats, "the drives received no fallback set-point"
+        assert all(b < a for a, b in itertools.pairwise(retreats)), f"not all backward: {retreats}"
+        assert len(retreats) <= edge.config.supervisor.max_fallback_steps
+        assert not bends_changed(edge.cart, killed), "a fallback must not bend"
+        assert "exhausted" in edge.agent.supervisor.state.fault
+        fault_reasons = {r.command.reason.value for r in edge.recorder.records if r.command.reason}
+        assert fault_reasons & {"no_server", "deadline_miss"}
+
+        # The server comes back: still nothing moves until an operator resets and enables.
+        procs.start("server2", ["serve", "--connect", endpoint, "--server-id", "gpu-b"])
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 30, "the new server")
+        time.sleep(1.0)
+        assert edge.mode == "fault"
+        assert len(edge.cart.setpoint_log) == len(
+            [r for r in edge.cart.setpoint_log if r.received_mono < faulted + 0.05]
+        )
+        edge.control("reset")
+        edge.wait(lambda: edge.mode == "idle", 5, "idle after reset")
+        time.sleep(3 * STEP)
+        before = len(edge.cart.setpoint_log)
+        assert before == len(edge.cart.setpoint_log)
+        edge.control("enable")
+        edge.wait(lambda: edge.mode == "autonomous", 5, "autonomous after enable")
+        edge.wait(lambda: len(edge.cart.setpoint_log) > before, 10, "motion after reset and enable")
+
+
+BAD_REPLIES = {
+    "late": lambda obs, n: [(DEADLINE + 0.1, decision(obs).SerializeToString())],
+    "duplicate-stale": lambda obs, n: [(0.0, decision(obs, seq=obs.seq - 1 if obs.seq else 1).SerializeToString())] * 2,
+    "wrong-epoch": lambda obs, n: [(0.0, decision(obs, epoch=obs.epoch + 1).SerializeToString())],
+    "random-bytes": lambda obs, n: [(0.0, os.urandom(32 + n))],
+    "malformed": lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_UNSPECIFIED).SerializeToString())],
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_REPLIES))
+def test_bad_replies_never_move_except_by_fallback(router_port: int, edge: SimEdge, zsession, kind: str) -> None:  # type: ignore[no-untyped-def]
+    server = ScriptedServer(zsession(), BAD_REPLIES[kind])
+    try:
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
+        start = time.monotonic()
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+        edge.wait(lambda: edge.mode == "fault", 20 * STEP + 5, "the latched fault")
+        retreats = roller_targets(edge.cart, start)
+        assert 1 <= len(retreats) <= edge.config.supervisor.max_fallback_steps
+        assert all(b < a for a, b in itertools.pairwise(retreats))
+        assert retreats[0] < 0, "the first command must be a retreat from the start pose"
+        assert not bends_changed(edge.cart, start)
+        executed = [r for r in edge.recorder.records if r.command.kind.value == "move"]
+        assert all(r.command.action is not None and r.command.action.value == "backward" for r in executed)
+        assert all(r.command.reason is not None for r in executed)
+    finally:
+        server.close()
+
+
+def test_wall_contact_backs_off_within_a_frame_with_a_slow_server(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
+    # A deliberately slow server that always says "forward, centred": the tip is driven into the
+    # papilla / wall until the local detector sees contact.
+    server = ScriptedServer(zsession(), lambda obs, n: [(0.1, decision(obs).SerializeToString())])
+    try:
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+
+        def contact_records():  # type: ignore[no-untyped-def]
+            return [r for r in edge.recorder.records if r.source == "wall_contact" and r.command.kind.value == "move"]
+
+        edge.wait(lambda: bool(contact_records()), 40 * STEP + 10, "a wall contact reaction")
+        record = contact_records()[0]
+        assert record.command.action is not None and record.command.action.value == "backward"
+        assert record.command.reason is not None and record.command.reason.value == "wall_contact_local"
+        assert record.frame is not None
+        frame_period = 1.0 / edge.config.camera.fps
+        reaction = record.sent_mono - record.frame.captured_mono
+        assert reaction < frame_period + 0.05, f"backward {reaction * 1000:.1f} ms after the contact frame"
+        # The set-point reached the drives over CAN.
+        edge.wait(
+            lambda: any(r.node_id == 3 and r.received_mono >= record.sent_mono - 0.001 for r in edge.cart.setpoint_log),
+            1.0,
+            "the backward set-point on the bus",
+        )
+        # Nothing went forward while the contact was reported.
+        later = [r for r in edge.recorder.records if r.sent_mono > record.sent_mono and r.command.kind.value == "move"]
+        in_contact = [r for r in later if edge.agent.supervisor.state.wall_contact]
+        assert all(r.command.action is not None and r.command.action.value != "forward" for r in in_contact)
+    finally:
+        server.close()

@@ -45,15 +45,20 @@ def pct(values: list[float], q: float) -> float:
 
 def summary_ms(values: list[float]) -> dict[str, float]:
     ms = [v * 1000 for v in values]
-    return {"n": len(ms), "p50_ms": round(pct(ms, 50), 3), "p99_ms": round(pct(ms, 99), 3),
-            "mean_ms": round(statistics.fmean(ms), 3), "max_ms": round(max(ms), 3)}
+    return {
+        "n": len(ms),
+        "p50_ms": round(pct(ms, 50), 3),
+        "p99_ms": round(pct(ms, 99), 3),
+        "mean_ms": round(statistics.fmean(ms), 3),
+        "max_ms": round(max(ms), 3),
+    }
 
 
 def endoscope_like_frame(seed: int = 0) -> np.ndarray:
     """A phantom frame when the simulator is importable, else a smooth synthetic one."""
     try:
-        from sim.phantom import Phantom
         from services.domain import Stage
+        from sim.phantom import Phantom
 
         phantom = Phantom(seed)
         return phantom.render(phantom.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(seed)))
@@ -78,8 +83,16 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
     motors.connect()
     motors.enable()
     zpair, ppair, wpair = ZenohPair(), ZenohPair(via_router=False), WebsocketPair()
-    names = ("encode", "zenoh_transport", "zenoh_peer_transport", "ws_transport", "can_send", "zenoh_total",
-             "zenoh_peer_total", "ws_total")
+    names = (
+        "encode",
+        "zenoh_transport",
+        "zenoh_peer_transport",
+        "ws_transport",
+        "can_send",
+        "zenoh_total",
+        "zenoh_peer_total",
+        "ws_total",
+    )
     parts: dict[str, list[float]] = {k: [] for k in names}
     seq = 0
 
@@ -89,8 +102,9 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
         t0 = time.perf_counter()
         jpeg = encode_jpeg(frame, 85)
         t1 = time.perf_counter()
-        obs = pb.Observation(cart_id="cart-1", epoch=1, seq=seq, stage=pb.STAGE_ENTRY_NAVIGATION, jpeg=jpeg,
-                             width=640, height=480)
+        obs = pb.Observation(
+            cart_id="cart-1", epoch=1, seq=seq, stage=pb.STAGE_ENTRY_NAVIGATION, jpeg=jpeg, width=640, height=480
+        )
         result = pair.client.request(obs)  # transport + validation
         t2 = time.perf_counter()
         assert result.decision is not None, result.failure
@@ -175,12 +189,22 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
     router = open_session(router_config(port))
     server_session = open_session(client_config(port))
     server = ScriptedServer(server_session, server_script)
-    config: EdgeConfig = load(None, EdgeConfig, {
-        "cart_id": "bench", "zenoh.mode": "client", "zenoh.connect": [f"tcp/127.0.0.1:{port}"],
-        "can.channel": f"bench-{uuid.uuid4().hex}", "metrics_port": 0, "step_hz": step_hz,
-        "decision_deadline_s": deadline_s, "supervisor.max_fallback_steps": 100000,
-        "supervisor.max_fallback_retreat_rad": 1e9, "kinematics.theta_z_min_rad": -1e6,
-    })
+    config: EdgeConfig = load(
+        None,
+        EdgeConfig,
+        {
+            "cart_id": "bench",
+            "zenoh.mode": "client",
+            "zenoh.connect": [f"tcp/127.0.0.1:{port}"],
+            "can.channel": f"bench-{uuid.uuid4().hex}",
+            "metrics_port": 0,
+            "step_hz": step_hz,
+            "decision_deadline_s": deadline_s,
+            "supervisor.max_fallback_steps": 100000,
+            "supervisor.max_fallback_retreat_rad": 1e9,
+            "kinematics.theta_z_min_rad": -1e6,
+        },
+    )
     cart = SimulatedCart(config.can)
     cart.start()
     session = open_session(config.zenoh)
@@ -223,8 +247,9 @@ def bench_wall_contact(trials: int) -> dict[str, Any]:
 
     camera = ToggleCamera(endoscope_like_frame(), contact_frame())
     # The model says "stop" (no motion) and is slow: only the local detector can react in time.
-    agent, cart, close = _agent(lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP).SerializeToString())],
-                                camera, 0.2, 2.0)
+    agent, cart, close = _agent(
+        lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP).SerializeToString())], camera, 0.2, 2.0
+    )
     recorder = _Records()
     agent.subscribers.append(recorder)
     reactions: list[float] = []
@@ -237,15 +262,27 @@ def bench_wall_contact(trials: int) -> dict[str, Any]:
             end = time.monotonic() + 1.0
             record = None
             while record is None and time.monotonic() < end:
-                record = next((r for r in recorder.records[seen:] if r.source == "wall_contact"
-                               and r.command.kind.value == "move"), None)
+                record = next(
+                    (
+                        r
+                        for r in recorder.records[seen:]
+                        if r.source == "wall_contact" and r.command.kind.value == "move"
+                    ),
+                    None,
+                )
                 time.sleep(0.0005)
             camera.contact = False
             if record is None or record.frame is None:
                 continue
             time.sleep(0.05)
-            accepted = next((p.received_mono for p in cart.setpoint_log
-                             if p.node_id == 3 and p.received_mono >= record.sent_mono - 0.001), None)
+            accepted = next(
+                (
+                    p.received_mono
+                    for p in cart.setpoint_log
+                    if p.node_id == 3 and p.received_mono >= record.sent_mono - 0.001
+                ),
+                None,
+            )
             if accepted is not None:
                 reactions.append(accepted - record.frame.captured_mono)
             time.sleep(0.1)
@@ -275,8 +312,9 @@ def bench_deadline_miss(trials: int, deadline_s: float = 0.1) -> dict[str, Any]:
         if r.result is None or r.result.failure is None:
             continue
         due = r.result.started_mono + deadline_s
-        accepted = next((s.received_mono for s in log if s.node_id == 3 and s.received_mono >= r.sent_mono - 0.001),
-                        None)
+        accepted = next(
+            (s.received_mono for s in log if s.node_id == 3 and s.received_mono >= r.sent_mono - 0.001), None
+        )
         if accepted is not None:
             after.append(accepted - due)
     return summary_ms(after) | {"target_ms": 5.0, "deadline_ms": deadline_s * 1000}

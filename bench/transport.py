@@ -12,6 +12,7 @@ from collections.abc import Callable
 import msgpack
 import zenoh
 from websockets.sync.client import connect as ws_connect
+from websockets.sync.server import ServerConnection
 from websockets.sync.server import serve as ws_serve
 
 from edge_agent.inference import InferenceClient
@@ -70,7 +71,7 @@ class ZenohPair:
 
     @staticmethod
     def _answer(query: zenoh.Query) -> None:
-        obs = pb.Observation.FromString(query.payload.to_bytes())
+        obs = pb.Observation.FromString(query.payload.to_bytes() if query.payload is not None else b"")
         reply = pb.Decision(
             cart_id=obs.cart_id,
             epoch=obs.epoch,
@@ -104,7 +105,7 @@ class WebsocketPair:
         self.ws = ws_connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None)
 
     @staticmethod
-    def _handler(ws) -> None:  # type: ignore[no-untyped-def]
+    def _handler(ws: ServerConnection) -> None:
         for message in ws:
             req = msgpack.unpackb(message)
             ws.send(

@@ -65,9 +65,7 @@ def clamp(current: Joints, requested: Joints, config: KinematicsConfig) -> tuple
         raise ValueError(f"cannot clamp non-finite joint angles: current {current}, requested {requested}")
     step = config.max_step_rad
     target: list[float] = []
-    for now, wanted, (low, high) in zip(
-        current.as_tuple(), requested.as_tuple(), joint_limits(config), strict=True
-    ):
+    for now, wanted, (low, high) in zip(current.as_tuple(), requested.as_tuple(), joint_limits(config), strict=True):
         # Keep the requested float itself when it is within the rate limit: recomputing it as
         # now + (wanted − now) can differ in the last bit and would report a spurious clamp.
         value = wanted if abs(wanted - now) <= step else now + math.copysign(step, wanted - now)

@@ -123,8 +123,7 @@ class SupervisorSettings:
             raise ConfigError(f"kinematics.max_step_rad must be positive, not {k.max_step_rad}")
         if k.insertion_step_rad <= 0:
             raise ConfigError(
-                f"kinematics.insertion_step_rad must be positive (backward must retreat), "
-                f"not {k.insertion_step_rad}"
+                f"kinematics.insertion_step_rad must be positive (backward must retreat), not {k.insertion_step_rad}"
             )
         if k.bend_step_rad < 0:
             raise ConfigError(f"kinematics.bend_step_rad must not be negative, not {k.bend_step_rad}")
@@ -136,13 +135,10 @@ class SupervisorSettings:
                 f"({k.theta_z_max_rad}) must contain 0, the supervisor's starting set-point"
             )
         if s.max_fallback_steps < 0:
-            raise ConfigError(
-                f"supervisor.max_fallback_steps must not be negative, not {s.max_fallback_steps}"
-            )
+            raise ConfigError(f"supervisor.max_fallback_steps must not be negative, not {s.max_fallback_steps}")
         if not (math.isfinite(s.max_fallback_retreat_rad) and s.max_fallback_retreat_rad >= 0):
             raise ConfigError(
-                f"supervisor.max_fallback_retreat_rad must be a finite number ≥ 0, "
-                f"not {s.max_fallback_retreat_rad}"
+                f"supervisor.max_fallback_retreat_rad must be a finite number ≥ 0, not {s.max_fallback_retreat_rad}"
             )
 
 
@@ -333,9 +329,7 @@ def transition(
         case BeginStep():
             if state.mode not in MOVING_MODES:
                 return state, None
-            return replace(
-                state, outstanding=(state.epoch, state.next_seq), next_seq=state.next_seq + 1
-            ), None
+            return replace(state, outstanding=(state.epoch, state.next_seq), next_seq=state.next_seq + 1), None
         case DecisionArrived():
             return _on_decision(state, event, settings)
         case RequestFailed(epoch=epoch, seq=seq, reason=reason):
@@ -404,9 +398,7 @@ def _on_control(state: SupervisorState, command: ControlCommand) -> tuple[Superv
             "check that the drives are connected and enabled",
         )
     if mode is Mode.IDLE:
-        return _invalidate(
-            state, mode=Mode.AUTONOMOUS, refused="", fallback_steps=0, fallback_retreat_rad=0.0
-        ), None
+        return _invalidate(state, mode=Mode.AUTONOMOUS, refused="", fallback_steps=0, fallback_retreat_rad=0.0), None
     if mode is Mode.PAUSED:
         return _refuse(state, "enable refused: paused; resume instead")
     if mode in (Mode.FAULT, Mode.ESTOP):
@@ -430,9 +422,7 @@ def _on_decision(
     after = replace(state, mode=Mode.AUTONOMOUS, fallback_steps=0, fallback_retreat_rad=0.0)
     if decision.action is Action.STOP:
         after = _count(after, executed=1)
-        return after, Command(
-            CommandKind.HOLD, Action.STOP, after.setpoint, after.setpoint, False, None, after.mode
-        )
+        return after, Command(CommandKind.HOLD, Action.STOP, after.setpoint, after.setpoint, False, None, after.mode)
     requested = state.setpoint + delta(decision.action, settings.kinematics)
     target, clamped = clamp(state.setpoint, requested, settings.kinematics)
     after = _count(replace(after, setpoint=target), executed=1, clamped=int(clamped))
@@ -463,10 +453,7 @@ def _retreat(
     target, clamped = clamp(state.setpoint, requested, settings.kinematics)
     steps = state.fallback_steps + 1
     retreated = state.fallback_retreat_rad + abs(target.theta_z - state.setpoint.theta_z)
-    if (
-        steps > bounds.max_fallback_steps
-        or retreated > bounds.max_fallback_retreat_rad + _RETREAT_TOLERANCE_RAD
-    ):
+    if steps > bounds.max_fallback_steps or retreated > bounds.max_fallback_retreat_rad + _RETREAT_TOLERANCE_RAD:
         after = _count(
             _invalidate(
                 state,
@@ -621,8 +608,7 @@ class Supervisor:
     def _handle(self, event: Event) -> tuple[SupervisorState, Command | None]:
         if self._dispatching == threading.get_ident():
             raise RuntimeError(
-                f"a supervisor listener called back into the supervisor with {event!r}; "
-                "listeners must only observe"
+                f"a supervisor listener called back into the supervisor with {event!r}; listeners must only observe"
             )
         with self._lock:
             before = self._state

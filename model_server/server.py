@@ -11,7 +11,6 @@ import threading
 from wsgiref.simple_server import WSGIServer
 
 import zenoh
-
 from prometheus_client import CollectorRegistry
 
 from model_server.backends.base import Backend, create_backend

@@ -17,7 +17,7 @@ import zenoh
 from prometheus_client import CollectorRegistry
 
 from edge_agent.agent import EdgeAgent
-from edge_agent.camera import CameraError, open_camera
+from edge_agent.camera import CameraError, CameraSource, open_camera
 from edge_agent.motors import CanopenMotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord
 from edge_agent.supervisor import Supervisor
@@ -92,7 +92,9 @@ def build_edge(
     registry = registry if registry is not None else CollectorRegistry()
     metrics = EdgeMetrics(registry, config.decision_deadline_s)
     closers: list[Any] = []
-    sim_cart = sim_camera = None
+    sim_cart: Any = None
+    sim_camera: Any = None
+    camera: CameraSource
     subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
     if sim_seed is not None:
         from sim.camera import SimCamera

@@ -69,8 +69,9 @@ class SimCamera(CameraSource):
     def for_cart(cls, phantom: Phantom, cart: _Cart, config: CameraConfig, seed: int = 0) -> SimCamera:
         """A camera on ``cart``'s drives, homed at a random entry start drawn from ``seed``."""
         origin = phantom.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(seed))
-        return cls(phantom, cart.joints, origin=origin, fps=config.fps, width=config.width, height=config.height,
-                   seed=seed)
+        return cls(
+            phantom, cart.joints, origin=origin, fps=config.fps, width=config.width, height=config.height, seed=seed
+        )
 
     @property
     def truth(self) -> GroundTruth | None:
@@ -127,7 +128,8 @@ def register(phantom: Phantom, pose_source: PoseSource, origin: Joints | None = 
     """Register camera source ``sim``: ``open_camera`` then builds a SimCamera from ``CameraConfig``."""
 
     def factory(config: CameraConfig) -> CameraSource:
-        return SimCamera(phantom, pose_source, origin=origin, fps=config.fps, width=config.width,
-                         height=config.height, seed=seed)
+        return SimCamera(
+            phantom, pose_source, origin=origin, fps=config.fps, width=config.width, height=config.height, seed=seed
+        )
 
     register_camera_source("sim", factory)

@@ -176,8 +176,10 @@ class Phantom:
         past = a.past_orifice(pose.position)
         entry = not inside and (
             r.region is Region.DUCT
-            or (past >= -cfg.entry_margin_mm
-                and a.orifice_offset(pose.position) <= a.orifice_radius - cfg.scope.tip_radius_mm)
+            or (
+                past >= -cfg.entry_margin_mm
+                and a.orifice_offset(pose.position) <= a.orifice_radius - cfg.scope.tip_radius_mm
+            )
         )
         stone_box = boxes[Target.CALCULUS]
         centred = (

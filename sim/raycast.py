@@ -73,8 +73,9 @@ class RayCaster:
         # Around the duodenum the texture seam must fall on a whole number of periods.
         self.duodenum_v = round(2 * np.pi * a.duodenum_radius / 32.0) * 32.0 / (2 * np.pi)
 
-    def cast(self, origin: np.ndarray, d: tuple[np.ndarray, np.ndarray, np.ndarray], region: Region,
-             segment: int) -> Hits:
+    def cast(
+        self, origin: np.ndarray, d: tuple[np.ndarray, np.ndarray, np.ndarray], region: Region, segment: int
+    ) -> Hits:
         """Cast unit rays ``d`` from ``origin`` (a camera in ``region``; ``segment`` in the duct)."""
         if region is Region.DUCT:
             return self._duct(float(origin[0]), float(origin[1]), float(origin[2]), *d, segment)
@@ -109,7 +110,8 @@ class RayCaster:
         t = np.where(cap, t_cap, t_wall)
         hits.t = t
         hits.kind = np.where(cap, Kind.PAPILLA, np.where(t_wall >= self.far, Kind.NOTHING, Kind.DUODENUM)).astype(
-            np.uint8)
+            np.uint8
+        )
         px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
         inv_r = F32(1.0 / a.duodenum_radius)
         hits.ny, hits.nz = -py * inv_r, -pz * inv_r  # toward the axis; nx stays 0
@@ -130,8 +132,9 @@ class RayCaster:
             hits.through_orifice[idx] = ex * ex + ey * ey + ez * ez - along * along < a.orifice_radius**2
         return hits
 
-    def _duct(self, ox: Scalar, oy: Scalar, oz: Scalar, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray,
-              start: int) -> Hits:
+    def _duct(
+        self, ox: Scalar, oy: Scalar, oz: Scalar, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, start: int
+    ) -> Hits:
         """Rays from inside the duct, starting in segment ``start``; origins shared or per ray."""
         out = Hits(dx.size)
         out.t[:] = np.inf
@@ -143,8 +146,15 @@ class RayCaster:
         out.t[~np.isfinite(out.t)] = 200.0
         return out
 
-    def _walk(self, o: tuple[Scalar, Scalar, Scalar], d: tuple[np.ndarray, np.ndarray, np.ndarray], k: int,
-              active: np.ndarray, direction: int, out: Hits) -> np.ndarray:
+    def _walk(
+        self,
+        o: tuple[Scalar, Scalar, Scalar],
+        d: tuple[np.ndarray, np.ndarray, np.ndarray],
+        k: int,
+        active: np.ndarray,
+        direction: int,
+        out: Hits,
+    ) -> np.ndarray:
         """Follow ``active`` rays segment by segment in ``direction``; returns the rays that left the
         first segment the other way."""
         reverse = np.zeros(0, np.int64)
@@ -169,8 +179,14 @@ class RayCaster:
             on_wall = (t_wall <= t_ahead) & (t_wall <= t_behind)
             hit = np.flatnonzero(on_wall)
             if hit.size:
-                self._wall_hit(k, active[hit], t_wall[hit], (dx[hit], dy[hit], dz[hit]),
-                               (_take(ox, hit), _take(oy, hit), _take(oz, hit)), out)
+                self._wall_hit(
+                    k,
+                    active[hit],
+                    t_wall[hit],
+                    (dx[hit], dy[hit], dz[hit]),
+                    (_take(ox, hit), _take(oy, hit), _take(oz, hit)),
+                    out,
+                )
             onward = t_ahead < t_behind if direction > 0 else t_behind <= t_ahead
             moving = ~on_wall & onward
             if first:
@@ -183,8 +199,15 @@ class RayCaster:
     def vertices_at(self, k: int) -> tuple[float, float, float]:
         return _floats(self.anatomy.duct_vertices[k])
 
-    def _wall_hit(self, k: int, index: np.ndarray, t: np.ndarray, d: tuple[np.ndarray, np.ndarray, np.ndarray],
-                  o: tuple[Scalar, Scalar, Scalar], out: Hits) -> None:
+    def _wall_hit(
+        self,
+        k: int,
+        index: np.ndarray,
+        t: np.ndarray,
+        d: tuple[np.ndarray, np.ndarray, np.ndarray],
+        o: tuple[Scalar, Scalar, Scalar],
+        out: Hits,
+    ) -> None:
         ax, ay, az = _floats(self.axes[k])
         vx, vy, vz = self.vertices_at(k)
         rx, ry, rz = o[0] + t * d[0] - vx, o[1] + t * d[1] - vy, o[2] + t * d[2] - vz
@@ -199,8 +222,7 @@ class RayCaster:
         angle = np.arctan2(rx * s2[0] + ry * s2[1] + rz * s2[2], rx * s1[0] + ry * s1[1] + rz * s1[2])
         out.v[index] = angle * F32(self.around) + 61.0
 
-    def _stone(self, o: tuple[Scalar, Scalar, Scalar], d: tuple[np.ndarray, np.ndarray, np.ndarray],
-               out: Hits) -> None:
+    def _stone(self, o: tuple[Scalar, Scalar, Scalar], d: tuple[np.ndarray, np.ndarray, np.ndarray], out: Hits) -> None:
         """Intersect the calculus (an ellipsoid) and keep it where it is nearer than the wall."""
         a = self.anatomy
         m = (a.calculus_rotation.T / a.calculus_axes[:, None]).astype(F32)  # world → unit-sphere frame
@@ -232,8 +254,13 @@ class RayCaster:
         out.v[hit] = np.where(big_x, pl[2], np.where(big_y, pl[0], pl[1])) * 4.0 + 57.0
 
 
-def _plane_exit(o: tuple[Scalar, Scalar, Scalar], d: tuple[np.ndarray, np.ndarray, np.ndarray],
-                point: tuple[float, float, float], normal: np.ndarray, sign: int) -> np.ndarray:
+def _plane_exit(
+    o: tuple[Scalar, Scalar, Scalar],
+    d: tuple[np.ndarray, np.ndarray, np.ndarray],
+    point: tuple[float, float, float],
+    normal: np.ndarray,
+    sign: int,
+) -> np.ndarray:
     """Distance to the plane through ``point`` for rays crossing it along ``sign × normal``; else inf."""
     nx, ny, nz = (float(c) for c in normal)
     dn = d[0] * nx + d[1] * ny + d[2] * nz

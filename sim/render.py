@@ -98,8 +98,11 @@ class Renderer:
         self._lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0 + 0.5).astype(np.uint8)
         self._albedo = [(_ALBEDO[:, c] * anatomy.colour_jitter[c]).astype(F32) for c in range(3)]
         self._caster = RayCaster(anatomy, config.far_mm)
-        blotches = cv2.resize(np.random.default_rng(anatomy.texture_seed + 1).random((6, 8)).astype(F32), (w, h),
-                              interpolation=cv2.INTER_CUBIC)
+        blotches = cv2.resize(
+            np.random.default_rng(anatomy.texture_seed + 1).random((6, 8)).astype(F32),
+            (w, h),
+            interpolation=cv2.INTER_CUBIC,
+        )
         self._blotches = np.clip(0.82 + 0.25 * blotches, 0.0, 1.0)
         self._mucosa = tuple(float(c) for c in _ALBEDO[Kind.DUODENUM] * anatomy.colour_jitter)
 
@@ -114,11 +117,18 @@ class Renderer:
         hits = self._caster.cast(pose.position, d, region, segment)
         reference = self._caster.axes[max(segment, 0)] if region is Region.DUCT else self.anatomy.approach
         image, value = self._shade(pose.position, d, hits, reference)
-        return Rendering(image, hits.kind.reshape(shape), hits.t.reshape(shape), value.reshape(shape),
-                         hits.through_orifice.reshape(shape), region)
+        return Rendering(
+            image,
+            hits.kind.reshape(shape),
+            hits.t.reshape(shape),
+            value.reshape(shape),
+            hits.through_orifice.reshape(shape),
+            region,
+        )
 
-    def _shade(self, origin: np.ndarray, d: tuple[np.ndarray, ...], hits: Hits,
-               duct_axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _shade(
+        self, origin: np.ndarray, d: tuple[np.ndarray, ...], hits: Hits, duct_axis: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         cfg, a = self.config, self.anatomy
         kind, t = hits.kind, hits.t
         mottle, vessel, hu, hv = self._sample(hits.u, hits.v)
@@ -139,8 +149,18 @@ class Renderer:
         occlusion = 1.0 - folds * 0.12 * (1.0 - np.sin(phase))
         # Bump mapping in a tangent frame: tangent = the tube's axis (x for the duodenum and the
         # papilla, the duct's local axis, the stone's first axis) made orthogonal to the normal.
-        ref = np.array([[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], duct_axis, [1.0, 0, 0],
-                        self.anatomy.calculus_rotation[:, 0], [1.0, 0, 0]], F32)
+        ref = np.array(
+            [
+                [1.0, 0, 0],
+                [1.0, 0, 0],
+                [1.0, 0, 0],
+                duct_axis,
+                [1.0, 0, 0],
+                self.anatomy.calculus_rotation[:, 0],
+                [1.0, 0, 0],
+            ],
+            F32,
+        )
         rx, ry, rz = ref[kind, 0], ref[kind, 1], ref[kind, 2]
         rn = rx * nx + ry * ny + rz * nz
         tx, ty, tz = rx - rn * nx, ry - rn * ny, rz - rn * nz
@@ -184,16 +204,24 @@ class Renderer:
             for c in range(3):
                 linear[c] += red * (np.where(stone, F32(_STONE_OUT[c]), F32(_RED_OUT[c])) * glow - linear[c])
         shape = (cfg.height, cfg.width)
-        image = cv2.merge([self._lut[(np.clip(linear[c], 0.0, 1.0) * 4095.0).astype(np.int32)].reshape(shape)
-                           for c in (2, 1, 0)])  # BGR
+        image = cv2.merge(
+            [self._lut[(np.clip(linear[c], 0.0, 1.0) * 4095.0).astype(np.int32)].reshape(shape) for c in (2, 1, 0)]
+        )  # BGR
         if float(t.min()) < cfg.focus_near_mm:
             blur = _smoothstep(cfg.focus_near_mm, 1.5, t).reshape(shape)
             image = cv2.blendLinear(cv2.GaussianBlur(image, (0, 0), sigmaX=2.5), image, blur, 1.0 - blur)
         image = cv2.resize(image, (cfg.out_width, cfg.out_height), interpolation=cv2.INTER_LINEAR)
         return image, value.astype(F32) * F32(1.0 / 255.0)
 
-    def _papilla(self, origin: np.ndarray, d: tuple[np.ndarray, ...], t: np.ndarray, cap: np.ndarray,
-                 albedo: list[np.ndarray], shade: np.ndarray) -> None:
+    def _papilla(
+        self,
+        origin: np.ndarray,
+        d: tuple[np.ndarray, ...],
+        t: np.ndarray,
+        cap: np.ndarray,
+        albedo: list[np.ndarray],
+        shade: np.ndarray,
+    ) -> None:
         """The papilla's pink fades into the mucosa at its base; the orifice has a redder rim."""
         a = self.anatomy
         tc = t[cap]
@@ -217,8 +245,14 @@ class Renderer:
         falloff = (0.7 + 0.3 * self._profile / self._profile.max()).reshape(shape) * self._blotches
         small = np.clip(colour * falloff[..., None], 0.0, 1.0)
         image = cv2.resize((small * 255.0 + 0.5).astype(np.uint8), (cfg.out_width, cfg.out_height))
-        return Rendering(image, np.full(shape, Kind.TISSUE, np.uint8), np.zeros(shape, F32),
-                         np.zeros(shape, F32), np.zeros(shape, bool), Region.TISSUE)
+        return Rendering(
+            image,
+            np.full(shape, Kind.TISSUE, np.uint8),
+            np.zeros(shape, F32),
+            np.zeros(shape, F32),
+            np.zeros(shape, bool),
+            Region.TISSUE,
+        )
 
     def _sample(self, u: np.ndarray, v: np.ndarray) -> list[np.ndarray]:
         """Bilinear lookup of the 4-channel texture at surface coordinates (mm): 4 arrays."""

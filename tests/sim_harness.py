@@ -13,6 +13,7 @@ from typing import Any
 
 import zenoh
 
+from edge_agent.agent import EdgeAgent
 from edge_agent.records import StepRecord
 from protos import pb
 from services import keys
@@ -20,6 +21,7 @@ from services.config import EdgeConfig, load
 from services.launch import EdgeProcess, build_edge
 from services.operator import CartLink
 from services.zenoh_session import client_config, open_session
+from sim.drives import SimulatedCart
 
 
 class Recorder:
@@ -55,12 +57,13 @@ class SimEdge:
         assert self.link.wait_alive(10), "the edge did not declare its liveliness token"
 
     @property
-    def agent(self):  # type: ignore[no-untyped-def]
+    def agent(self) -> EdgeAgent:
         return self.process.agent
 
     @property
-    def cart(self):  # type: ignore[no-untyped-def]
-        return self.process.sim_cart
+    def cart(self) -> SimulatedCart:
+        cart: SimulatedCart = self.process.sim_cart
+        return cart
 
     @property
     def mode(self) -> str:
@@ -138,7 +141,7 @@ class ScriptedServer:
         self._token = session.liveliness().declare_token(keys.alive_server(server_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
-        obs = pb.Observation.FromString(query.payload.to_bytes())
+        obs = pb.Observation.FromString(query.payload.to_bytes() if query.payload is not None else b"")
         self.count += 1
         n = self.count
         key = query.key_expr
@@ -158,7 +161,7 @@ class ScriptedServer:
         self._queryable.undeclare()
 
 
-def decision(obs: pb.Observation, action: int = pb.ACTION_FORWARD, **changes: Any) -> pb.Decision:
+def decision(obs: pb.Observation, action: pb.Action = pb.ACTION_FORWARD, **changes: Any) -> pb.Decision:
     d = pb.Decision(
         cart_id=obs.cart_id,
         epoch=obs.epoch,

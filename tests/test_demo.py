@@ -34,7 +34,10 @@ def _alive(pid: int) -> bool:
 def test_demo_runs_the_three_stages(tmp_path: Path) -> None:
     out = subprocess.run(
         [*BILIVLA, "demo", "--json", "--seed", "7", "--step-hz", "5", "--max-steps", "50", "--out", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=240,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
     )
     assert out.returncode == 0, out.stdout + out.stderr
     report = json.loads(out.stdout)
@@ -56,8 +59,13 @@ def test_demo_runs_the_three_stages(tmp_path: Path) -> None:
 
 
 def test_ctrl_c_leaves_nothing_running(tmp_path: Path) -> None:
-    demo = subprocess.Popen([*BILIVLA, "demo", "--step-hz", "2", "--out", str(tmp_path)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    demo = subprocess.Popen(
+        [*BILIVLA, "demo", "--step-hz", "2", "--out", str(tmp_path)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     assert demo.stdout is not None
     pids_file = tmp_path / "logs" / "pids"
     seen = []

@@ -53,9 +53,7 @@ def test_delta_scales_with_the_configured_steps() -> None:
     [
         pytest.param((0.0, 0.0, 0.0), (0.06, -0.06, 0.4), (0.06, -0.06, 0.4), False, id="inside"),
         pytest.param((0.0, 0.0, 0.0), (0.8, -0.8, 0.9), (0.5, -0.5, 0.5), True, id="rate-limit-each-joint"),
-        pytest.param(
-            (0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.5, 0.0, 0.0), False, id="rate-limit-bound-included"
-        ),
+        pytest.param((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), (0.5, 0.0, 0.0), False, id="rate-limit-bound-included"),
         pytest.param((1.15, 0.0, 0.0), (1.21, 0.0, 0.0), (1.2, 0.0, 0.0), True, id="theta-x-upper"),
         pytest.param((0.0, -1.18, 0.0), (0.0, -1.24, 0.0), (0.0, -1.2, 0.0), True, id="theta-y-lower"),
         pytest.param((0.0, 0.0, -1.8), (0.0, 0.0, -2.2), (0.0, 0.0, -2.0), True, id="theta-z-min"),
@@ -140,15 +138,12 @@ def test_clamped_target_is_within_limits_and_rate(
 
 @settings(max_examples=300, deadline=None)
 @given(config=configs, data=st.data(), action=st.sampled_from(Action))
-def test_an_allowed_step_is_sent_unchanged(
-    config: KinematicsConfig, data: st.DataObject, action: Action
-) -> None:
+def test_an_allowed_step_is_sent_unchanged(config: KinematicsConfig, data: st.DataObject, action: Action) -> None:
     current = data.draw(inside(config))
     requested = current + delta(action, config)
     target, clamped = clamp(current, requested, config)
     if within_limits(requested, config) and all(
-        abs(r - c) <= config.max_step_rad
-        for r, c in zip(requested.as_tuple(), current.as_tuple(), strict=True)
+        abs(r - c) <= config.max_step_rad for r, c in zip(requested.as_tuple(), current.as_tuple(), strict=True)
     ):
         assert (target, clamped) == (requested, False)
 
@@ -159,8 +154,6 @@ def test_outside_the_limits_a_joint_never_moves_further_out(
     config: KinematicsConfig, current: Joints, requested: Joints
 ) -> None:
     target, _ = clamp(current, requested, config)
-    for now, value, (low, high) in zip(
-        current.as_tuple(), target.as_tuple(), joint_limits(config), strict=True
-    ):
+    for now, value, (low, high) in zip(current.as_tuple(), target.as_tuple(), joint_limits(config), strict=True):
         assert abs(value - now) <= config.max_step_rad + 1e-12
         assert min(low, now) <= value <= max(high, now)

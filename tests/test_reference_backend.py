@@ -45,8 +45,11 @@ def test_model_info_names_the_baseline_and_digests_its_parameters() -> None:
     assert len(info.digest) == 64 and int(info.digest, 16) >= 0
     assert ReferenceBackend().model.digest == info.digest
     assert ReferenceBackend(ReferenceParams(lumen_max_value=0.3)).model.digest != info.digest
-    assert "not bilivla" in (ReferenceBackend.__doc__ or "").lower() + (__import__(
-        "model_server.backends.reference", fromlist=["x"]).__doc__ or "").lower()
+    assert (
+        "not bilivla"
+        in (ReferenceBackend.__doc__ or "").lower()
+        + (__import__("model_server.backends.reference", fromlist=["x"]).__doc__ or "").lower()
+    )
 
 
 def test_created_by_name() -> None:
@@ -56,8 +59,11 @@ def test_created_by_name() -> None:
 
 
 def test_one_result_per_request_in_order() -> None:
-    requests = [BackendRequest(as_sent(phantom(s).render(start(s, stage))), stage, f"{stage.value} instruction")
-                for s in (0, 1) for stage in Stage]
+    requests = [
+        BackendRequest(as_sent(phantom(s).render(start(s, stage))), stage, f"{stage.value} instruction")
+        for s in (0, 1)
+        for stage in Stage
+    ]
     results = BACKEND.infer_batch(requests)
     assert len(results) == len(requests)
     for request, result in zip(requests, results, strict=True):
@@ -75,8 +81,9 @@ def test_wall_contact_gives_the_papers_safety_label() -> None:
         assert is_wall_contact_label(result.box, result.action)
 
 
-@pytest.mark.parametrize("image", [np.zeros((480, 640), np.uint8), np.zeros((4, 4, 3), np.uint8),
-                                   np.zeros((480, 640, 3), np.float32)])
+@pytest.mark.parametrize(
+    "image", [np.zeros((480, 640), np.uint8), np.zeros((4, 4, 3), np.uint8), np.zeros((480, 640, 3), np.float32)]
+)
 def test_a_bad_frame_is_a_failed_result_not_an_exception(image: np.ndarray) -> None:
     (result,) = BACKEND.infer_batch([BackendRequest(image, Stage.ENTRY_NAVIGATION, "")])
     assert not result.ok and "uint8" in result.error

@@ -153,8 +153,13 @@ def _project(ph: Phantom, joints: Joints, point: np.ndarray) -> tuple[float, flo
 
 @pytest.mark.parametrize(
     ("action", "expected"),
-    [(Action.RIGHT, (-40.0, 0.0)), (Action.LEFT, (40.0, 0.0)), (Action.UP, (0.0, 40.0)), (Action.DOWN, (0.0, -40.0)),
-     (Action.RIGHT_UP, (-40.0, 40.0))],
+    [
+        (Action.RIGHT, (-40.0, 0.0)),
+        (Action.LEFT, (40.0, 0.0)),
+        (Action.UP, (0.0, 40.0)),
+        (Action.DOWN, (0.0, -40.0)),
+        (Action.RIGHT_UP, (-40.0, 40.0)),
+    ],
 )
 def test_one_bend_step_shifts_a_target_near_the_centre_by_about_40_px(
     action: Action, expected: tuple[float, float]

@@ -88,9 +88,7 @@ def decision(
     return DecisionArrived(epoch, seq, target, box, action)
 
 
-def failed(
-    reason: FallbackReason = FallbackReason.DEADLINE_MISS, epoch: int = EPOCH, seq: int = SEQ
-) -> RequestFailed:
+def failed(reason: FallbackReason = FallbackReason.DEADLINE_MISS, epoch: int = EPOCH, seq: int = SEQ) -> RequestFailed:
     return RequestFailed(epoch, seq, reason)
 
 
@@ -225,9 +223,7 @@ def test_transition_table(
     if kind is MOVE:
         assert action is not None
         assert command.requested == start.setpoint + delta(action, SETTINGS.kinematics)
-        assert (command.target, command.clamped) == clamp(
-            start.setpoint, command.requested, SETTINGS.kinematics
-        )
+        assert (command.target, command.clamped) == clamp(start.setpoint, command.requested, SETTINGS.kinematics)
         assert after.setpoint == command.target
     else:
         assert command.target == command.requested == after.setpoint == start.setpoint
@@ -355,8 +351,7 @@ def test_fallback_exhausts_after_max_retreats_with_an_operator_message() -> None
     assert command == Command(HOLD, None, setpoint, setpoint, False, R.EXHAUSTED, FT)
     assert state.mode is FT and state.setpoint == setpoint
     assert (
-        state.fault
-        == "fallback exhausted after 4 retreats (last: deadline_miss): check the model server, then reset"
+        state.fault == "fallback exhausted after 4 retreats (last: deadline_miss): check the model server, then reset"
     )
     assert state.last_reason is R.EXHAUSTED
 
@@ -371,17 +366,12 @@ def test_fallback_exhausted_by_distance_names_the_distance() -> None:
 
 def test_wall_contact_exhaustion_points_at_the_endoscope() -> None:
     after, _ = transition(make(FB, fallback_steps=4), WallContactChanged(True), SETTINGS)
-    assert (
-        "(last: wall_contact_local): check the endoscope's position against the wall, then reset"
-        in after.fault
-    )
+    assert "(last: wall_contact_local): check the endoscope's position against the wall, then reset" in after.fault
 
 
 def test_a_retreat_that_meets_the_distance_bound_exactly_is_allowed() -> None:
     # 0.4 + 0.4 + 0.4 + 0.4 + 0.4 is 2.0000000000000004 in floats: that must not count as exceeding 2.0.
-    exact = SupervisorSettings(
-        supervisor=SupervisorConfig(max_fallback_steps=10, max_fallback_retreat_rad=2.0)
-    )
+    exact = SupervisorSettings(supervisor=SupervisorConfig(max_fallback_steps=10, max_fallback_retreat_rad=2.0))
     state = make(AU, outstanding=None)
     for _ in range(5):
         state, command = transition(state, BeginStep(), exact)
@@ -402,9 +392,7 @@ def test_zero_allowed_retreats_fault_at_the_first_failure() -> None:
 
 
 def test_a_valid_decision_ends_the_fallback_episode() -> None:
-    state, _ = transition(
-        make(FB, fallback_steps=3, fallback_retreat_rad=1.2), decision(Action.LEFT), SETTINGS
-    )
+    state, _ = transition(make(FB, fallback_steps=3, fallback_retreat_rad=1.2), decision(Action.LEFT), SETTINGS)
     assert (state.mode, state.fallback_steps, state.fallback_retreat_rad) == (AU, 0, 0.0)
     assert state.counters.executed == 1
 
@@ -435,10 +423,7 @@ def test_a_latched_fault_needs_reset_position_sync_and_enable() -> None:
         assert state.mode is FT
         assert command is None or command.kind is not MOVE
     state, _ = transition(state, ENABLE, SETTINGS)
-    assert (
-        state.refused.startswith("enable refused: fault latched (camera stale")
-        and "reset first" in state.refused
-    )
+    assert state.refused.startswith("enable refused: fault latched (camera stale") and "reset first" in state.refused
     state, _ = transition(state, RESET, SETTINGS)
     assert (state.mode, state.fault, state.fallback_steps, state.last_reason) == (ID, "", 0, None)
     state, _ = transition(state, ENABLE, SETTINGS)
@@ -609,9 +594,7 @@ def test_no_move_reaches_a_listener_after_a_concurrent_estop() -> None:
             request = supervisor.begin_step()
             if request is not None:
                 supervisor.handle(DecisionArrived(*request, Target.LUMEN, CENTRE, Action.RIGHT))
-                supervisor.handle(
-                    DecisionArrived(*request, Target.LUMEN, CENTRE, Action.FORWARD)
-                )  # duplicate
+                supervisor.handle(DecisionArrived(*request, Target.LUMEN, CENTRE, Action.FORWARD))  # duplicate
 
     def camera_loop() -> None:
         contact = False
@@ -782,9 +765,7 @@ class SupervisorMachine(RuleBasedStateMachine):
         assert self.transitions[-1] == Transition(before, event, after, command)
         self.check(before, event, after, command)
 
-    def check(
-        self, before: SupervisorState, event: Event, after: SupervisorState, command: Command | None
-    ) -> None:
+    def check(self, before: SupervisorState, event: Event, after: SupervisorState, command: Command | None) -> None:
         k, bounds = self.settings.kinematics, self.settings.supervisor
         moved = command is not None and command.kind is CommandKind.MOVE
 
@@ -792,14 +773,9 @@ class SupervisorMachine(RuleBasedStateMachine):
         if before.mode not in MOVING_MODES or isinstance(event, (Control, StageChanged, BeginStep)):
             assert not moved, (before.mode, event)
         # No MOVE from a reply or failure that is not the outstanding request's.
-        if (
-            isinstance(event, (DecisionArrived, RequestFailed))
-            and (event.epoch, event.seq) != before.outstanding
-        ):
+        if isinstance(event, (DecisionArrived, RequestFailed)) and (event.epoch, event.seq) != before.outstanding:
             assert command is None
-            assert after == replace(
-                before, counters=replace(before.counters, discarded=before.counters.discarded + 1)
-            )
+            assert after == replace(before, counters=replace(before.counters, discarded=before.counters.discarded + 1))
         if isinstance(event, WallContactChanged) and moved:
             assert event.in_contact and not before.wall_contact
         # After a latched fault or estop nothing moves until RESET and then ENABLE.
@@ -848,11 +824,7 @@ class SupervisorMachine(RuleBasedStateMachine):
         elif self.latched and isinstance(event, Control):
             if event.command is ControlCommand.RESET and after.mode is Mode.IDLE:
                 self.reset_since_latch = True
-            if (
-                event.command is ControlCommand.ENABLE
-                and self.reset_since_latch
-                and after.mode is Mode.AUTONOMOUS
-            ):
+            if event.command is ControlCommand.ENABLE and self.reset_since_latch and after.mode is Mode.AUTONOMOUS:
                 self.latched = False
         if self.latched and not self.reset_since_latch:
             assert after.mode in (Mode.FAULT, Mode.ESTOP)

@@ -83,8 +83,11 @@ def contact_views() -> list[tuple[str, np.ndarray]]:
         # Random bends and depths around the stage starts: tissue near the lens over much of the view.
         for k in range(30):
             base = start(seed, list(Stage)[k % 3])
-            joints = Joints(base.theta_x + rng.normal(0, 0.35), base.theta_y + rng.normal(0, 0.35),
-                            base.theta_z + rng.uniform(-1.0, 6.0))
+            joints = Joints(
+                base.theta_x + rng.normal(0, 0.35),
+                base.theta_y + rng.normal(0, 0.35),
+                base.theta_z + rng.uniform(-1.0, 6.0),
+            )
             view = ph.observe(joints)
             if view.truth.wall_contact and view.truth.region != "tissue":
                 views.append((f"near seed {seed} ({view.truth.region})", sensor_noise(view.image, rng)))
@@ -103,8 +106,13 @@ def test_contact_views_are_detected() -> None:
 
 def test_no_false_alarm_on_normal_views_along_oracle_trajectories() -> None:
     rng = np.random.default_rng(3)
-    normal = [sensor_noise(v.image, rng) for seed in SEEDS for stage in Stage
-              for v in oracle_episode(seed, stage).views if not v.truth.wall_contact]
+    normal = [
+        sensor_noise(v.image, rng)
+        for seed in SEEDS
+        for stage in Stage
+        for v in oracle_episode(seed, stage).views
+        if not v.truth.wall_contact
+    ]
     alarms = sum(DETECTOR(image) for image in normal)
     print(f"false-positive rate {alarms}/{len(normal)}")
     assert len(normal) >= 100

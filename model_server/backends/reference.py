@@ -72,8 +72,9 @@ class ReferenceBackend(Backend):
     def __init__(self, params: ReferenceParams | None = None, rule: RuleConfig | None = None) -> None:
         self.params = params or ReferenceParams()
         self.rule = rule or RuleConfig()
-        blob = json.dumps({"params": dataclasses.asdict(self.params), "rule": dataclasses.asdict(self.rule)},
-                          sort_keys=True).encode()
+        blob = json.dumps(
+            {"params": dataclasses.asdict(self.params), "rule": dataclasses.asdict(self.rule)}, sort_keys=True
+        ).encode()
         self._info = ModelInfo(name="reference-detector", version="1", digest=hashlib.sha256(blob).hexdigest())
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 
@@ -86,8 +87,14 @@ class ReferenceBackend(Backend):
 
     def _infer(self, request: BackendRequest) -> BackendResult:
         image = request.image
-        if not (isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
-                and image.shape[0] >= 8 and image.shape[1] >= 8):
+        if not (
+            isinstance(image, np.ndarray)
+            and image.dtype == np.uint8
+            and image.ndim == 3
+            and image.shape[2] == 3
+            and image.shape[0] >= 8
+            and image.shape[1] >= 8
+        ):
             shape = getattr(image, "shape", None)
             return BackendResult(ok=False, error=f"expected an H×W×3 uint8 BGR image, got {shape}")
         height, width = image.shape[:2]
@@ -96,8 +103,13 @@ class ReferenceBackend(Backend):
         box = None if contact else self.detect(request.stage.target, small, hsv)
         decision = decide(request.stage, box, wall_contact=contact, width=width, height=height, config=self.rule)
         b = decision.box
-        raw = json.dumps({"target": decision.target.value, "box": [round(v, 4) for v in (b.x, b.y, b.w, b.h)],
-                          "action": decision.action.value})
+        raw = json.dumps(
+            {
+                "target": decision.target.value,
+                "box": [round(v, 4) for v in (b.x, b.y, b.w, b.h)],
+                "action": decision.action.value,
+            }
+        )
         return BackendResult(ok=True, target=decision.target, box=decision.box, action=decision.action, raw_output=raw)
 
     def _prepare(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -8,7 +8,7 @@ from edge_agent.records import StepRecord
 from edge_agent.supervisor import CommandKind, SupervisorState
 from protos import pb
 from services.domain import Joints
-from services.metrics import MODE_VALUES, EdgeMetrics
+from services.metrics import EdgeMetrics
 from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
 
 
@@ -67,7 +67,6 @@ class MetricsSubscriber:
     def on_step(self, record: StepRecord) -> None:
         m = self.metrics
         command = record.command
-        m.mode.set(MODE_VALUES[command.mode])
         if command.reason is not None:
             m.fallbacks.labels(reason=command.reason.value).inc()
         if command.kind is CommandKind.MOVE and command.action is not None:

@@ -25,7 +25,7 @@ from edge_agent.telemetry import MetricsSubscriber
 from protos import pb
 from services import keys
 from services.config import EdgeConfig
-from services.metrics import EdgeMetrics, serve_metrics
+from services.metrics import MODE_VALUES, EdgeMetrics, serve_metrics
 from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
 from services.zenoh_session import ZenohConnectError, open_session
 
@@ -98,7 +98,6 @@ def build_edge(
     subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
     if sim_seed is not None:
         from sim.camera import SimCamera
-
         from sim.drives import SimulatedCart
         from sim.phantom import Phantom
 
@@ -118,6 +117,8 @@ def build_edge(
             raise EdgeStartError(str(exc)) from exc
     motors = CanopenMotorBus(config.can)
     supervisor = Supervisor.from_config(config)
+    # The mode gauge follows every transition, not only those that command the drives.
+    supervisor.add_listener(lambda t: metrics.mode.set(MODE_VALUES[t.after.mode]))
     agent = EdgeAgent(config, session, camera, motors, supervisor, subs)
     return EdgeProcess(agent, registry, closers, sim_cart, sim_camera)
 

@@ -56,6 +56,16 @@ def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: S
         assert "exhausted" in edge.agent.supervisor.state.fault
         fault_reasons = {r.command.reason.value for r in edge.recorder.records if r.command.reason}
         assert fault_reasons & {"no_server", "deadline_miss"}
+        # The same story in the edge's metrics.
+        registry = edge.process.registry
+        fallbacks = sum(
+            registry.get_sample_value("bilivla_edge_fallback_total", {"reason": r}) or 0
+            for r in ("no_server", "deadline_miss")
+        )
+        assert fallbacks == len(retreats)
+        assert (registry.get_sample_value("bilivla_edge_decision_latency_seconds_count") or 0) >= 3
+        assert registry.get_sample_value("bilivla_edge_actions_total", {"action": "backward"}) == len(retreats)
+        assert registry.get_sample_value("bilivla_edge_mode") == 4  # fault, per the gauge's help text
 
         # The server comes back: still nothing moves until an operator resets and enables.
         procs.start("server2", ["serve", "--connect", endpoint, "--server-id", "gpu-b"])

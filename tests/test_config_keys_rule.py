@@ -117,3 +117,9 @@ def test_rule_config_focus_radius() -> None:
     assert decide(Stage.ENTRY_NAVIGATION, box, wall_contact=False).action is Action.RIGHT
     wide = RuleConfig(focus_radius_px=80)
     assert decide(Stage.ENTRY_NAVIGATION, box, wall_contact=False, config=wide).action is Action.FORWARD
+
+
+@pytest.mark.parametrize(("name", "cls"), [("cart.example.toml", EdgeConfig), ("server.example.toml", ServerConfig)])
+def test_shipped_example_configs_load(name: str, cls: type) -> None:
+    config = load(Path(__file__).resolve().parents[1] / "deploy" / name, cls)
+    assert config.zenoh.mode == "client"

@@ -165,3 +165,31 @@ def test_over_zenoh_end_to_end(zsession) -> None:  # type: ignore[no-untyped-def
     assert client.request(_observation(30)).failure is FallbackReason.NO_SERVER
     client.close()
     engine.stop()
+
+
+def test_server_exports_metrics_over_http(zsession, router_port: int) -> None:  # type: ignore[no-untyped-def]
+    import httpx
+
+    from model_server.server import ModelServer
+    from services.config import ServerConfig
+    from services.processes import free_port
+    from services.zenoh_session import client_config
+
+    port = free_port()
+    server = ModelServer(ServerConfig(server_id="gpu-m", http_port=port, zenoh=client_config(router_port)))
+    server.start()
+    try:
+        client = InferenceClient(zsession(), "default", "cart-1", 0.5)
+        end = time.monotonic() + 5
+        while not client.liveness.alive and time.monotonic() < end:
+            time.sleep(0.01)
+        observation = _observation(1)
+        observation.jpeg = encode_jpeg(np.full((480, 640, 3), 90, np.uint8))
+        assert client.request(observation).decision is not None
+        text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text
+        assert 'bilivla_server_requests_total{outcome="ok"} 1.0' in text
+        assert "bilivla_server_request_duration_seconds_bucket" in text
+        assert 'bilivla_server_model_info{digest="' in text and 'name="reference-detector"' in text
+        client.close()
+    finally:
+        server.close()

@@ -145,3 +145,41 @@ def test_wall_contact_backs_off_within_a_frame_with_a_slow_server(router_port: i
         assert all(r.command.action is not None and r.command.action.value != "forward" for r in in_contact)
     finally:
         server.close()
+
+
+def _steady_server(zsession):  # type: ignore[no-untyped-def]
+    """Always a valid, harmless decision: stop."""
+    return ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_STOP).SerializeToString())])
+
+
+def test_camera_lost_mid_run_holds_and_latches(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
+    server = _steady_server(zsession)
+    try:
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+        edge.wait(lambda: len(edge.model_steps()) >= 2, 10, "two model steps")
+        lost = time.monotonic()
+        edge.process.sim_camera.stop()  # the cable is pulled: no more frames
+        edge.wait(lambda: edge.mode == "fault", edge.config.camera.max_frame_age_s + 2 * STEP + 2, "the fault")
+        assert edge.agent.supervisor.state.last_reason is not None
+        assert edge.agent.supervisor.state.last_reason.value == "camera_stale"
+        assert not roller_targets(edge.cart, lost + 0.01) and not bends_changed(edge.cart, lost + 0.01)
+    finally:
+        server.close()
+
+
+def test_drive_emcy_quick_stops_and_latches(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
+    server = _steady_server(zsession)
+    try:
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+        edge.wait(lambda: len(edge.model_steps()) >= 2, 10, "two model steps")
+        edge.cart.drives[3].inject_fault()
+        edge.wait(lambda: edge.mode == "fault", 5, "the drive fault")
+        state = edge.agent.supervisor.state
+        assert state.last_reason is not None and state.last_reason.value == "drive_fault"
+        assert "node 3" in state.fault
+        kinds = [r.command.kind.value for r in edge.recorder.records if r.source == "drive"]
+        assert "quick_stop" in kinds
+    finally:
+        server.close()

@@ -102,7 +102,7 @@ def _zenoh_overrides(mode: str | None, connect: list[str] | None, listen: list[s
 def router(
     config: ConfigOpt = None,
     listen: Annotated[list[str] | None, typer.Option(help="Endpoint to listen on.")] = None,
-    verbose: bool = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
     """Run a Zenoh router from our config (listens on tcp/127.0.0.1:7447 by default)."""
     _setup_logging(verbose)
@@ -132,7 +132,7 @@ def serve(
     mode: Annotated[str | None, typer.Option(help="Zenoh mode: peer, client or router.")] = None,
     http_port: Annotated[int | None, typer.Option("--http-port", help="Port of /metrics (0: off).")] = None,
     set_: SetOpt = None,
-    verbose: bool = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
     """Run a model server answering Observations on bilivla/infer/<pool>."""
     _setup_logging(verbose)
@@ -164,7 +164,7 @@ def edge(
     deadline: Annotated[float | None, typer.Option("--deadline", help="Decision deadline, seconds.")] = None,
     metrics_port: Annotated[int | None, typer.Option("--metrics-port", help="Port of /metrics (0: off).")] = None,
     set_: SetOpt = None,
-    verbose: bool = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
     """Run the edge agent: camera → model server → safety supervisor → CANopen drives."""
     _setup_logging(verbose)
@@ -266,10 +266,9 @@ def demo(
         "artifacts/demo"
     ),
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
-    verbose: bool = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
-    """The closed loop on the simulated phantom: router, model server and edge agent as processes on
-    loopback, the three ERCP stages instructed over Zenoh like an operator would."""
+    """The closed loop on the simulated phantom: router, server and edge as processes, three ERCP stages."""
     _setup_logging(verbose)
     from services.demo import DemoOptions, format_report, run_demo
 

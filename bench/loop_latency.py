@@ -203,6 +203,7 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
             "supervisor.max_fallback_steps": 100000,
             "supervisor.max_fallback_retreat_rad": 1e9,
             "kinematics.theta_z_min_rad": -1e6,
+            "can.heartbeat_period_s": 0.1,  # see services.demo.SIM_CAN_ARGS
         },
     )
     cart = SimulatedCart(config.can)

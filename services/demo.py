@@ -48,6 +48,13 @@ class DemoOptions:
     edge_args: list[str] = field(default_factory=list)
 
 
+# The simulated drives and the CANopen master share one Python process (and, in CI, two cores with
+# the router, the server and the test runner), so the heartbeat watch is given a 100 ms period
+# (quick stop after 300 ms of silence) instead of a real cart's 50 ms, where the heartbeat comes
+# from the kernel and the watch from the drive's firmware.
+SIM_CAN_ARGS = ["--set", "can.heartbeat_period_s=0.1"]
+
+
 def stage_succeeded(stage: Stage, truth: pb.SimTruth, last_action: int = pb.ACTION_UNSPECIFIED) -> bool:
     """The paper's success criteria per task, on the phantom's ground truth. Calculus localisation
     "aligns the visual axis with the calculus and halts in close proximity": centred and close per
@@ -156,6 +163,7 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
                 str(deadline),
                 "--metrics-port",
                 "0",
+                *SIM_CAN_ARGS,
                 *options.edge_args,
             ],
         )

@@ -45,6 +45,8 @@ class SimEdge:
             "metrics_port": 0,
             "step_hz": 5.0,
             "decision_deadline_s": 0.15,
+            # See services.demo.SIM_CAN_ARGS: drives and master share this loaded process.
+            "can.heartbeat_period_s": 0.1,
         }
         settings.update(overrides)
         self.config = load(None, EdgeConfig, settings)

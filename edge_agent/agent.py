@@ -19,9 +19,10 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import TypeVar
 
 import zenoh
-from google.protobuf.message import DecodeError
+from google.protobuf.message import DecodeError, Message
 
 from edge_agent.camera import CameraSource, CameraStaleError, Frame
 from edge_agent.inference import InferenceClient, InferenceResult
@@ -51,6 +52,8 @@ from services.domain import Joints, Mode
 from services.wire import PB_TO_CONTROL, PB_TO_STAGE, STAGE_TO_PB, joints_to_pb
 
 log = logging.getLogger(__name__)
+
+M = TypeVar("M", bound=Message)
 
 
 class EdgeAgent:
@@ -192,28 +195,20 @@ class EdgeAgent:
             self._act(WallContactChanged(contact), "wall_contact", frame=frame)
 
     def _on_stage(self, sample: zenoh.Sample) -> None:
-        try:
-            message = pb.StageCommand.FromString(sample.payload.to_bytes())
-        except DecodeError:
-            log.warning("ignored a StageCommand that does not parse")
-            return
-        stage = PB_TO_STAGE.get(message.stage)
-        if stage is None:
-            log.warning("ignored a StageCommand without a known stage")
+        message = _parse(pb.StageCommand, sample)
+        stage = PB_TO_STAGE.get(message.stage) if message is not None else None
+        if message is None or stage is None:
+            log.warning("ignored a StageCommand that does not parse or names no known stage")
             return
         self._instruction = message.instruction or stage.instruction
         log.info("stage %s from %s", stage.label, message.operator_id or "an operator")
         self._act(StageChanged(stage), "operator")
 
     def _on_control(self, sample: zenoh.Sample) -> None:
-        try:
-            message = pb.Control.FromString(sample.payload.to_bytes())
-        except DecodeError:
-            log.warning("ignored a Control message that does not parse")
-            return
-        command = PB_TO_CONTROL.get(message.command)
-        if command is None:
-            log.warning("ignored a Control message without a known command")
+        message = _parse(pb.Control, sample)
+        command = PB_TO_CONTROL.get(message.command) if message is not None else None
+        if message is None or command is None:
+            log.warning("ignored a Control message that does not parse or names no known command")
             return
         log.info("control %s from %s", command.value, message.operator_id or "an operator")
         self._act(Control(command), "operator")
@@ -308,3 +303,11 @@ class EdgeAgent:
     def _publish_state(self) -> None:
         if self._state_pub is not None:
             self._state_pub.put(self.edge_state().SerializeToString())
+
+
+def _parse(message_type: type[M], sample: zenoh.Sample) -> M | None:
+    """The sample's payload as ``message_type``, or None when it does not parse."""
+    try:
+        return message_type.FromString(sample.payload.to_bytes())
+    except DecodeError:
+        return None

@@ -57,21 +57,22 @@ from canopen.network import PeriodicMessageTask
 from canopen.pdo import PdoMap
 from canopen.profiles.p402 import State402
 
+from edge_agent.cia402 import (
+    CW_CHANGE_IMMEDIATELY,
+    CW_FAULT_RESET,
+    CW_HALT,
+    CW_NEW_SETPOINT,
+    PROFILE_POSITION,
+    SW_SETPOINT_ACK,
+    od_record,
+    od_variable,
+)
 from services.cart import DriveSpec, counts_to_joints, joints_to_counts
 from services.config import CanConfig, ConfigError
 from services.domain import Joints
 
 log = logging.getLogger(__name__)
 
-# Controlword bits used beyond State402's state-machine commands (CiA 402, profile position mode).
-CW_NEW_SETPOINT = 1 << 4
-CW_CHANGE_IMMEDIATELY = 1 << 5
-CW_FAULT_RESET = 1 << 7
-CW_HALT = 1 << 8
-# Statusword bits.
-SW_SETPOINT_ACK = 1 << 12
-
-PROFILE_POSITION = 1  # 0x6060 / 0x6061
 ABORT_CONNECTION_QUICK_STOP = 3  # 0x6007: what a drive does when it loses the master
 QUICK_STOP_AND_STAY = 6  # 0x605A: quick-stop ramp, then stay in QUICK STOP ACTIVE (position held)
 CIA402_PROFILE = 402  # low 16 bits of 0x1000 on a CiA 402 drive
@@ -285,39 +286,19 @@ def _translate(doing: str, spec: DriveSpec | None = None) -> Iterator[None]:
 # --- what the master knows of a drive's object dictionary -----------------------------------------
 
 
-def _variable(
-    index: int, subindex: int, name: str, data_type: int, access: str = "rw", default: int | None = None
-) -> od.ODVariable:
-    var = od.ODVariable(name, index, subindex)
-    var.data_type = data_type
-    var.access_type = access
-    var.default = default
-    var.pdo_mappable = index >= 0x6000
-    return var
-
-
-def _record(index: int, name: str, members: Sequence[od.ODVariable], sub0_access: str = "ro") -> od.ODRecord:
-    record = od.ODRecord(name, index)
-    highest = max(m.subindex for m in members)
-    record.add_member(_variable(index, 0, "Highest sub-index supported", od.UNSIGNED8, sub0_access, highest))
-    for member in members:
-        record.add_member(member)
-    return record
-
-
 def _pdo_objects(comm_index: int, map_index: int, label: str) -> tuple[od.ODRecord, od.ODRecord]:
-    comm = _record(
+    comm = od_record(
         comm_index,
         f"{label} communication parameter",
         [
-            _variable(comm_index, 1, "COB-ID", od.UNSIGNED32),
-            _variable(comm_index, 2, "Transmission type", od.UNSIGNED8),
-            _variable(comm_index, 3, "Inhibit time", od.UNSIGNED16),
-            _variable(comm_index, 5, "Event timer", od.UNSIGNED16),
+            od_variable(comm_index, 1, "COB-ID", od.UNSIGNED32),
+            od_variable(comm_index, 2, "Transmission type", od.UNSIGNED8),
+            od_variable(comm_index, 3, "Inhibit time", od.UNSIGNED16),
+            od_variable(comm_index, 5, "Event timer", od.UNSIGNED16),
         ],
     )
-    entries = [_variable(map_index, i, f"Mapped object {i}", od.UNSIGNED32) for i in range(1, 9)]
-    return comm, _record(map_index, f"{label} mapping parameter", entries, sub0_access="rw")
+    entries = [od_variable(map_index, i, f"Mapped object {i}", od.UNSIGNED32) for i in range(1, 9)]
+    return comm, od_record(map_index, f"{label} mapping parameter", entries, sub0_access="rw")
 
 
 def drive_object_dictionary() -> od.ObjectDictionary:
@@ -328,18 +309,18 @@ def drive_object_dictionary() -> od.ObjectDictionary:
     """
     dictionary = od.ObjectDictionary()
     for obj in (
-        _variable(0x1000, 0, "Device type", od.UNSIGNED32, "ro"),
-        _variable(0x1001, 0, "Error register", od.UNSIGNED8, "ro"),
-        _record(0x1016, "Consumer heartbeat time", [_variable(0x1016, 1, "Consumer 1", od.UNSIGNED32)]),
-        _variable(0x1017, 0, "Producer heartbeat time", od.UNSIGNED16),
-        _variable(0x6007, 0, "Abort connection option code", od.INTEGER16),
-        _variable(0x6040, 0, "Controlword", od.UNSIGNED16),
-        _variable(0x6041, 0, "Statusword", od.UNSIGNED16, "ro"),
-        _variable(0x605A, 0, "Quick stop option code", od.INTEGER16),
-        _variable(0x6060, 0, "Modes of operation", od.INTEGER8),
-        _variable(0x6061, 0, "Modes of operation display", od.INTEGER8, "ro"),
-        _variable(0x6064, 0, "Position actual value", od.INTEGER32, "ro"),
-        _variable(0x607A, 0, "Target position", od.INTEGER32),
+        od_variable(0x1000, 0, "Device type", od.UNSIGNED32, "ro"),
+        od_variable(0x1001, 0, "Error register", od.UNSIGNED8, "ro"),
+        od_record(0x1016, "Consumer heartbeat time", [od_variable(0x1016, 1, "Consumer 1", od.UNSIGNED32)]),
+        od_variable(0x1017, 0, "Producer heartbeat time", od.UNSIGNED16),
+        od_variable(0x6007, 0, "Abort connection option code", od.INTEGER16),
+        od_variable(0x6040, 0, "Controlword", od.UNSIGNED16),
+        od_variable(0x6041, 0, "Statusword", od.UNSIGNED16, "ro"),
+        od_variable(0x605A, 0, "Quick stop option code", od.INTEGER16),
+        od_variable(0x6060, 0, "Modes of operation", od.INTEGER8),
+        od_variable(0x6061, 0, "Modes of operation display", od.INTEGER8, "ro"),
+        od_variable(0x6064, 0, "Position actual value", od.INTEGER32, "ro"),
+        od_variable(0x607A, 0, "Target position", od.INTEGER32),
     ):
         dictionary.add_object(obj)
     for n in range(4):

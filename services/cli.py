@@ -7,11 +7,13 @@ the environment or decides which implementation to use.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import signal
 import sys
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -21,7 +23,7 @@ from services import config as cfg
 from services.domain import ControlCommand, Stage
 
 if TYPE_CHECKING:
-    import zenoh
+    from services.operator import CartLink
 
 app = typer.Typer(
     name="bilivla",
@@ -182,15 +184,29 @@ def edge(
         raise typer.Exit(1) from exc
 
 
-def _operator_session(connect: list[str] | None) -> zenoh.Session:
+@contextlib.contextmanager
+def _cart_link(connect: list[str] | None, cart_id: str) -> Iterator[CartLink]:
+    """A link to a live cart over a client session; exits with a clear error when there is none."""
+    from services.operator import CartLink
     from services.zenoh_session import ZenohConnectError, open_session
 
     endpoints = list(connect or ["tcp/127.0.0.1:7447"])
     try:
-        return open_session(cfg.ZenohConfig(mode="client", connect=endpoints))
+        session = open_session(cfg.ZenohConfig(mode="client", connect=endpoints))
     except ZenohConnectError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
+    try:
+        link = CartLink(session, cart_id, operator_id="cli")
+        try:
+            if not link.wait_alive(2.0):
+                typer.echo(f"error: cart {cart_id!r} is not alive on this Zenoh network", err=True)
+                raise typer.Exit(1)
+            yield link
+        finally:
+            link.close()
+    finally:
+        session.close()
 
 
 @app.command()
@@ -201,30 +217,16 @@ def stage(
     connect: ConnectOpt = None,
 ) -> None:
     """Send a stage instruction to a cart (entry navigation, lumen traversal, calculus localisation)."""
-    from services.operator import CartLink
+    from services.wire import STAGE_TO_PB
 
     try:
         target = Stage.parse(name)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
-    session = _operator_session(connect)
-    try:
-        link = CartLink(session, cart_id, operator_id="cli")
-        if not link.wait_alive(2.0):
-            typer.echo(f"error: cart {cart_id!r} is not alive on this Zenoh network", err=True)
-            raise typer.Exit(1)
+    with _cart_link(connect, cart_id) as link:
         link.send_stage(target, instruction)
-        state = link.wait_for(lambda s: s.stage == _stage_pb(target), 2.0)
+        state = link.wait_for(lambda s: s.stage == STAGE_TO_PB[target], 2.0)
         typer.echo(f"{cart_id}: stage {target.label}" + ("" if state else " sent (no confirmation yet)"))
-        link.close()
-    finally:
-        session.close()
-
-
-def _stage_pb(stage_: Stage) -> int:
-    from services.wire import STAGE_TO_PB
-
-    return STAGE_TO_PB[stage_]
 
 
 @app.command()
@@ -235,26 +237,19 @@ def control(
     connect: ConnectOpt = None,
 ) -> None:
     """Enable, pause, resume, emergency-stop or reset a cart."""
-    from services.operator import CartLink
     from services.wire import PB_TO_MODE
 
     try:
         cmd = ControlCommand(command.strip().lower())
     except ValueError as exc:
         raise typer.BadParameter(f"unknown command {command!r}: enable, pause, resume, estop or reset") from exc
-    session = _operator_session(connect)
-    try:
-        link = CartLink(session, cart_id, operator_id="cli")
-        if not link.wait_alive(2.0):
-            typer.echo(f"error: cart {cart_id!r} is not alive on this Zenoh network", err=True)
-            raise typer.Exit(1)
+    with _cart_link(connect, cart_id) as link:
+        before = link.state
         link.send_control(cmd, reason)
-        state = link.wait_for(lambda s: True, 1.0)
+        # The edge publishes its state after every command it handles: wait for the one after ours.
+        state = link.wait_for(lambda s: s is not before, 2.0)
         mode = PB_TO_MODE[state.mode].value if state is not None and state.mode in PB_TO_MODE else "unknown"
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
-        link.close()
-    finally:
-        session.close()
 
 
 @app.command()

@@ -33,7 +33,6 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
 
@@ -42,13 +41,26 @@ import canopen
 from canopen import objectdictionary as od
 from canopen.sdo import SdoAbortedError
 
+from edge_agent.cia402 import (
+    CW_CHANGE_IMMEDIATELY,
+    CW_FAULT_RESET,
+    CW_HALT,
+    CW_NEW_SETPOINT,
+    CW_RELATIVE,
+    PROFILE_POSITION,
+    SW_REMOTE,
+    SW_SETPOINT_ACK,
+    SW_TARGET_REACHED,
+    SW_VOLTAGE_ENABLED,
+    od_record,
+    od_variable,
+)
 from services.cart import DriveSpec, counts_to_joints
 from services.config import CanConfig
 from services.domain import Joints
 
 log = logging.getLogger(__name__)
 
-PROFILE_POSITION = 1
 DEVICE_TYPE_CIA402_SERVO = 0x00020192
 # A geared DC motor's encoder: fast enough that one step of the edge loop (≤ 0.5 rad, ~1300 counts)
 # completes in ~26 ms, as DESIGN's 2 Hz loop expects.
@@ -56,15 +68,6 @@ DEFAULT_PROFILE_VELOCITY = 50_000  # counts/s
 EMCY_HEARTBEAT_LOST = 0x8130  # CiA 301: life guard error or heartbeat error
 EMCY_OVERCURRENT = 0x2310  # CiA 402: continuous over-current
 
-_CW_NEW_SETPOINT = 1 << 4
-_CW_CHANGE_IMMEDIATELY = 1 << 5
-_CW_RELATIVE = 1 << 6
-_CW_FAULT_RESET = 1 << 7
-_CW_HALT = 1 << 8
-_SW_VOLTAGE_ENABLED = 1 << 4
-_SW_REMOTE = 1 << 9
-_SW_TARGET_REACHED = 1 << 10
-_SW_SETPOINT_ACK = 1 << 12
 
 
 class PowerState(enum.Enum):
@@ -105,26 +108,6 @@ class _Pdo:
     entries: tuple[tuple[int, int, int], ...]  # (index, subindex, bits) in frame order
 
 
-def _variable(
-    index: int, subindex: int, name: str, data_type: int, access: str = "rw", default: int | None = None
-) -> od.ODVariable:
-    var = od.ODVariable(name, index, subindex)
-    var.data_type = data_type
-    var.access_type = access
-    var.default = default
-    var.pdo_mappable = index >= 0x6000
-    return var
-
-
-def _record(index: int, name: str, members: Sequence[od.ODVariable], sub0_access: str = "ro") -> od.ODRecord:
-    record = od.ODRecord(name, index)
-    highest = max(m.subindex for m in members)
-    record.add_member(_variable(index, 0, "Highest sub-index supported", od.UNSIGNED8, sub0_access, highest))
-    for member in members:
-        record.add_member(member)
-    return record
-
-
 def _mapping_entry(index: int, bits: int, subindex: int = 0) -> int:
     return index << 16 | subindex << 8 | bits
 
@@ -137,31 +120,31 @@ def drive_object_dictionary(node_id: int, profile_velocity: int = DEFAULT_PROFIL
     """
     d = od.ObjectDictionary()
     for obj in (
-        _variable(0x1000, 0, "Device type", od.UNSIGNED32, "ro", DEVICE_TYPE_CIA402_SERVO),
-        _variable(0x1001, 0, "Error register", od.UNSIGNED8, "ro", 0),
-        _record(0x1016, "Consumer heartbeat time", [_variable(0x1016, 1, "Consumer 1", od.UNSIGNED32, "rw", 0)]),
-        _variable(0x1017, 0, "Producer heartbeat time", od.UNSIGNED16, "rw", 0),
-        _record(
+        od_variable(0x1000, 0, "Device type", od.UNSIGNED32, "ro", DEVICE_TYPE_CIA402_SERVO),
+        od_variable(0x1001, 0, "Error register", od.UNSIGNED8, "ro", 0),
+        od_record(0x1016, "Consumer heartbeat time", [od_variable(0x1016, 1, "Consumer 1", od.UNSIGNED32, "rw", 0)]),
+        od_variable(0x1017, 0, "Producer heartbeat time", od.UNSIGNED16, "rw", 0),
+        od_record(
             0x1018,
             "Identity object",
             [
-                _variable(0x1018, 1, "Vendor-ID", od.UNSIGNED32, "ro", 0),
-                _variable(0x1018, 2, "Product code", od.UNSIGNED32, "ro", 0x0B11),
-                _variable(0x1018, 3, "Revision number", od.UNSIGNED32, "ro", 1),
-                _variable(0x1018, 4, "Serial number", od.UNSIGNED32, "ro", node_id),
+                od_variable(0x1018, 1, "Vendor-ID", od.UNSIGNED32, "ro", 0),
+                od_variable(0x1018, 2, "Product code", od.UNSIGNED32, "ro", 0x0B11),
+                od_variable(0x1018, 3, "Revision number", od.UNSIGNED32, "ro", 1),
+                od_variable(0x1018, 4, "Serial number", od.UNSIGNED32, "ro", node_id),
             ],
         ),
-        _variable(0x603F, 0, "Error code", od.UNSIGNED16, "ro", 0),
-        _variable(0x6007, 0, "Abort connection option code", od.INTEGER16, "rw", 1),
-        _variable(0x6040, 0, "Controlword", od.UNSIGNED16, "rw", 0),
-        _variable(0x6041, 0, "Statusword", od.UNSIGNED16, "ro"),
-        _variable(0x605A, 0, "Quick stop option code", od.INTEGER16, "rw", 2),
-        _variable(0x6060, 0, "Modes of operation", od.INTEGER8, "rw", 0),
-        _variable(0x6061, 0, "Modes of operation display", od.INTEGER8, "ro"),
-        _variable(0x6064, 0, "Position actual value", od.INTEGER32, "ro"),
-        _variable(0x607A, 0, "Target position", od.INTEGER32, "rw", 0),
-        _variable(0x6081, 0, "Profile velocity", od.UNSIGNED32, "rw", profile_velocity),
-        _variable(0x6502, 0, "Supported drive modes", od.UNSIGNED32, "ro", 0x0001),
+        od_variable(0x603F, 0, "Error code", od.UNSIGNED16, "ro", 0),
+        od_variable(0x6007, 0, "Abort connection option code", od.INTEGER16, "rw", 1),
+        od_variable(0x6040, 0, "Controlword", od.UNSIGNED16, "rw", 0),
+        od_variable(0x6041, 0, "Statusword", od.UNSIGNED16, "ro"),
+        od_variable(0x605A, 0, "Quick stop option code", od.INTEGER16, "rw", 2),
+        od_variable(0x6060, 0, "Modes of operation", od.INTEGER8, "rw", 0),
+        od_variable(0x6061, 0, "Modes of operation display", od.INTEGER8, "ro"),
+        od_variable(0x6064, 0, "Position actual value", od.INTEGER32, "ro"),
+        od_variable(0x607A, 0, "Target position", od.INTEGER32, "rw", 0),
+        od_variable(0x6081, 0, "Profile velocity", od.UNSIGNED32, "rw", profile_velocity),
+        od_variable(0x6502, 0, "Supported drive modes", od.UNSIGNED32, "ro", 0x0001),
     ):
         d.add_object(obj)
     defaults = {
@@ -175,23 +158,23 @@ def drive_object_dictionary(node_id: int, profile_velocity: int = DEFAULT_PROFIL
         ):
             cob_id = base + 0x100 * n + node_id
             d.add_object(
-                _record(
+                od_record(
                     comm,
                     f"PDO communication parameter 0x{comm:04X}",
                     [
-                        _variable(comm, 1, "COB-ID", od.UNSIGNED32, "rw", cob_id if n == 0 else cob_id | 1 << 31),
-                        _variable(comm, 2, "Transmission type", od.UNSIGNED8, "rw", transmission),
-                        _variable(comm, 3, "Inhibit time", od.UNSIGNED16, "rw", 0),
-                        _variable(comm, 5, "Event timer", od.UNSIGNED16, "rw", 0),
+                        od_variable(comm, 1, "COB-ID", od.UNSIGNED32, "rw", cob_id if n == 0 else cob_id | 1 << 31),
+                        od_variable(comm, 2, "Transmission type", od.UNSIGNED8, "rw", transmission),
+                        od_variable(comm, 3, "Inhibit time", od.UNSIGNED16, "rw", 0),
+                        od_variable(comm, 5, "Event timer", od.UNSIGNED16, "rw", 0),
                     ],
                 )
             )
             entries = defaults.get(mapping, [])
-            record = _record(
+            record = od_record(
                 mapping,
                 f"PDO mapping parameter 0x{mapping:04X}",
                 [
-                    _variable(
+                    od_variable(
                         mapping,
                         i,
                         f"Mapped object {i}",
@@ -346,7 +329,7 @@ class SimulatedDrive:
                 self._on_master_lost()
             if self._state is not PowerState.OPERATION_ENABLED or self._mode != PROFILE_POSITION:
                 return
-            if self._controlword & _CW_HALT or self._position == self._target:
+            if self._controlword & CW_HALT or self._position == self._target:
                 return
             travel = self._velocity * dt
             remaining = self._target - self._position
@@ -360,25 +343,25 @@ class SimulatedDrive:
     # -- CiA 402 ---------------------------------------------------------------------------------------
 
     def _statusword(self) -> int:
-        word = self._state.value | _SW_REMOTE
+        word = self._state.value | SW_REMOTE
         if self._state in _POWERED:
-            word |= _SW_VOLTAGE_ENABLED
-        if self._position == self._target or self._controlword & _CW_HALT:
-            word |= _SW_TARGET_REACHED
+            word |= SW_VOLTAGE_ENABLED
+        if self._position == self._target or self._controlword & CW_HALT:
+            word |= SW_TARGET_REACHED
         if self._setpoint_ack:
-            word |= _SW_SETPOINT_ACK
+            word |= SW_SETPOINT_ACK
         return word
 
     def _on_controlword(self, controlword: int) -> None:
         previous, self._controlword = self._controlword, controlword
         state = self._state
         if state is PowerState.FAULT:
-            if controlword & _CW_FAULT_RESET and not previous & _CW_FAULT_RESET:
+            if controlword & CW_FAULT_RESET and not previous & CW_FAULT_RESET:
                 self._fault_reset()
             return
         if state in (PowerState.NOT_READY_TO_SWITCH_ON, PowerState.FAULT_REACTION_ACTIVE):
             return
-        if controlword & _CW_FAULT_RESET:
+        if controlword & CW_FAULT_RESET:
             return  # a fault reset outside FAULT does nothing
         command = controlword & 0x0F
         if command & 0x02 == 0:  # disable voltage (transitions 7, 9, 10, 12)
@@ -413,10 +396,10 @@ class SimulatedDrive:
     def _profile_position(self, previous: int, controlword: int) -> None:
         if self._mode != PROFILE_POSITION:
             return
-        if controlword & _CW_NEW_SETPOINT and not previous & _CW_NEW_SETPOINT:
-            base = self._target if controlword & _CW_RELATIVE else 0.0
+        if controlword & CW_NEW_SETPOINT and not previous & CW_NEW_SETPOINT:
+            base = self._target if controlword & CW_RELATIVE else 0.0
             target = base + self._target_register
-            if controlword & _CW_CHANGE_IMMEDIATELY or self._position == self._target:
+            if controlword & CW_CHANGE_IMMEDIATELY or self._position == self._target:
                 self._target, self._pending_target = target, None
             else:
                 self._pending_target = target
@@ -424,7 +407,7 @@ class SimulatedDrive:
             self.setpoint_log.append(
                 SetpointRecord(time.monotonic(), self.spec.node_id, round(target), self._rx_timestamp)
             )
-        elif previous & _CW_NEW_SETPOINT and not controlword & _CW_NEW_SETPOINT:
+        elif previous & CW_NEW_SETPOINT and not controlword & CW_NEW_SETPOINT:
             self._setpoint_ack = False
 
     def _quick_stop(self) -> None:

@@ -25,18 +25,10 @@ from services.config import CanConfig
 from services.domain import Joints
 from sim.can_gateway import SocketcandGateway, frame_line, parse_send
 from sim.drives import PowerState, SimulatedCart
+from tests.waiting import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 HEARTBEAT_S = 0.05
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.001)
-    return time.monotonic() - start
 
 
 @pytest.fixture

@@ -26,18 +26,9 @@ from services.cart import joints_to_counts
 from services.config import CanConfig, ConfigError
 from services.domain import Joints
 from sim.drives import EMCY_OVERCURRENT, PowerState, SimulatedCart
+from tests.waiting import wait_for
 
 HEARTBEAT_S = 0.05
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> float:
-    """Poll ``predicate`` every millisecond; the seconds it took. Fails the test after ``timeout_s``."""
-    start = time.monotonic()
-    while not predicate():
-        if time.monotonic() - start > timeout_s:
-            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.001)
-    return time.monotonic() - start
 
 
 @pytest.fixture

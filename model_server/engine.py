@@ -13,7 +13,6 @@ Deadlines are kept on this host's monotonic clock: a request's deadline is its r
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections.abc import Callable
@@ -40,6 +39,14 @@ class _Pending:
 
 
 class Engine:
+    """Queue → micro-batch → backend → one reply per request.
+
+    At most one request per cart waits in the queue: a newer frame from the same cart replaces the
+    queued older one, which is answered at once as superseded (the edge has moved on to the new one
+    anyway). The queue is bounded (``max_queue``): past it a request is refused at once as overloaded
+    rather than left to age. ``stop()`` answers everything still queued.
+    """
+
     def __init__(
         self,
         backend: Backend,
@@ -47,51 +54,90 @@ class Engine:
         metrics: ServerMetrics,
         max_batch_size: int = 8,
         batch_window_s: float = 0.0,
+        max_queue: int = 64,
     ) -> None:
         self.backend = backend
         self.server_id = server_id
         self.metrics = metrics
         self.max_batch_size = max_batch_size
         self.batch_window_s = batch_window_s
-        self._queue: queue.SimpleQueue[_Pending | None] = queue.SimpleQueue()
+        self.max_queue = max_queue
+        # Insertion-ordered: the oldest waiting cart first. Keyed by cart: one waiting request each.
+        self._waiting: dict[str, _Pending] = {}
+        self._cond = threading.Condition()
+        self._stopping = False
         self._thread: threading.Thread | None = None
         model = backend.model
         metrics.model_info.info({"name": model.name, "version": model.version, "digest": model.digest})
 
     def start(self) -> None:
+        self._stopping = False
         self._thread = threading.Thread(target=self._run, name="engine", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
+        """Finish the batch in flight, answer every queued request as cancelled, stop the worker."""
+        with self._cond:
+            self._stopping = True
+            cancelled = list(self._waiting.values())
+            self._waiting.clear()
+            self._cond.notify_all()
+        for item in cancelled:
+            self._answer(item, pb.DECISION_SERVER_ERROR, "server shutting down", "cancelled")
         if self._thread is not None:
-            self._queue.put(None)
             self._thread.join(timeout=5.0)
             self._thread = None
 
     def submit(self, observation: pb.Observation, reply: ReplyFn) -> None:
-        """Queue one request; ``reply`` is called exactly once, from the engine thread."""
+        """Queue one request; ``reply`` is called exactly once (from the engine thread, or at once
+        from the caller's thread when the request is refused or supersedes nothing can take)."""
         now = time.monotonic()
         budget = observation.deadline_s if observation.deadline_s > 0 else 1.0
-        self._queue.put(_Pending(observation, reply, now, now + budget))
+        item = _Pending(observation, reply, now, now + budget)
+        refused = superseded = None
+        with self._cond:
+            if self._stopping:
+                refused = (item, "server shutting down", "cancelled")
+            else:
+                superseded = self._waiting.pop(observation.cart_id, None)
+                if superseded is None and len(self._waiting) >= self.max_queue:
+                    refused = (item, f"server overloaded: {self.max_queue} requests already queued", "overloaded")
+                else:
+                    self._waiting[observation.cart_id] = item
+                    self._cond.notify()
+        if superseded is not None:
+            self._answer(superseded, pb.DECISION_DEADLINE_EXCEEDED, "superseded by a newer frame", "superseded")
+        if refused is not None:
+            self._answer(refused[0], pb.DECISION_SERVER_ERROR, refused[1], refused[2])
+
+    @property
+    def queued(self) -> int:
+        with self._cond:
+            return len(self._waiting)
+
+    def _take_batch(self) -> list[_Pending] | None:
+        with self._cond:
+            while not self._waiting and not self._stopping:
+                self._cond.wait()
+            if self._stopping and not self._waiting:
+                return None
+            if self.batch_window_s > 0 and len(self._waiting) < self.max_batch_size:
+                end = time.monotonic() + self.batch_window_s
+                while len(self._waiting) < self.max_batch_size and not self._stopping:
+                    remaining = end - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    self._cond.wait(remaining)
+            carts = list(self._waiting)[: self.max_batch_size]
+            return [self._waiting.pop(cart) for cart in carts]
 
     def _run(self) -> None:
         while True:
-            first = self._queue.get()
-            if first is None:
+            batch = self._take_batch()
+            if batch is None:
                 return
-            batch = [first]
-            window_end = time.monotonic() + self.batch_window_s
-            while len(batch) < self.max_batch_size:
-                remaining = window_end - time.monotonic()
-                try:
-                    item = self._queue.get(timeout=max(0.0, remaining)) if remaining > 0 else self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if item is None:
-                    self._serve(batch)
-                    return
-                batch.append(item)
-            self._serve(batch)
+            if batch:
+                self._serve(batch)
 
     def _serve(self, batch: list[_Pending]) -> None:
         start = time.monotonic()

@@ -32,7 +32,14 @@ class ModelServer:
         self.metrics = ServerMetrics(self.registry)
         self.backend = backend if backend is not None else create_backend(config.backend)
         self.backend.load()
-        self.engine = Engine(self.backend, config.server_id, self.metrics, config.max_batch_size, config.batch_window_s)
+        self.engine = Engine(
+            self.backend,
+            config.server_id,
+            self.metrics,
+            config.max_batch_size,
+            config.batch_window_s,
+            config.max_queue,
+        )
         self._session: zenoh.Session | None = None
         self._frontend: ZenohFrontend | None = None
         self._http: WSGIServer | None = None

@@ -180,6 +180,8 @@ class ServerConfig:
     max_batch_size: int = 8
     # How long the engine waits to fill a batch once a request is queued, seconds.
     batch_window_s: float = 0.0
+    # Most requests that may wait (one per cart); past it a request is refused at once as overloaded.
+    max_queue: int = 64
     # HTTP API and /metrics port; 0 turns HTTP off.
     http_port: int = 0
     http_host: str = "127.0.0.1"
@@ -187,7 +189,7 @@ class ServerConfig:
 
     def validate(self) -> None:
         self.zenoh.validate()
-        _positive(self, "max_batch_size")
+        _positive(self, "max_batch_size", "max_queue")
 
 
 @dataclass

@@ -74,7 +74,8 @@ class ServerMetrics:
         )
         self.requests = Counter(
             "bilivla_server_requests_total",
-            "Requests by outcome (ok, format_failure, deadline_exceeded, bad_request, error).",
+            "Requests by outcome: ok, format_failure, deadline_exceeded, superseded, overloaded, cancelled, "
+            "bad_request, error.",
             ["outcome"],
             registry=registry,
         )

@@ -57,10 +57,10 @@ class ScriptedBackend(Backend):
         return out
 
 
-def _observation(seq: int, deadline_s: float = 0.5) -> pb.Observation:
+def _observation(seq: int, deadline_s: float = 0.5, cart_id: str = "cart-1") -> pb.Observation:
     jpeg = encode_jpeg(np.full((48, 64, 3), 120, np.uint8))
     return pb.Observation(
-        cart_id="cart-1",
+        cart_id=cart_id,
         epoch=1,
         seq=seq,
         stage=pb.STAGE_LUMEN_TRAVERSAL,
@@ -112,8 +112,8 @@ def test_engine_batches_across_carts_and_drops_expired() -> None:
     engine.submit(_observation(0), reply)  # occupies the backend for 100 ms
     time.sleep(0.02)
     for seq in range(1, 6):
-        engine.submit(_observation(seq), reply)
-    engine.submit(_observation(99, deadline_s=0.03), reply)  # expires while the first batch runs
+        engine.submit(_observation(seq, cart_id=f"cart-{seq}"), reply)
+    engine.submit(_observation(99, deadline_s=0.03, cart_id="cart-99"), reply)  # expires during the first batch
     end = time.monotonic() + 5
     while len(got) < 7 and time.monotonic() < end:
         time.sleep(0.01)
@@ -193,3 +193,44 @@ def test_server_exports_metrics_over_http(zsession, router_port: int) -> None:  
         client.close()
     finally:
         server.close()
+
+
+def test_a_newer_frame_replaces_the_queued_one_of_the_same_cart() -> None:
+    registry = CollectorRegistry()
+    backend = ScriptedBackend(delay_s=0.1)
+    engine = _engine(backend, registry)
+    got: dict[int, pb.Decision] = {}
+    engine.submit(_observation(1, cart_id="cart-a"), lambda d: got.__setitem__(d.seq, d))  # in flight
+    time.sleep(0.02)
+    engine.submit(_observation(2, cart_id="cart-b"), lambda d: got.__setitem__(d.seq, d))  # queued
+    engine.submit(_observation(3, cart_id="cart-b"), lambda d: got.__setitem__(d.seq, d))  # replaces 2
+    assert got[2].status == pb.DECISION_DEADLINE_EXCEEDED and "superseded" in got[2].error
+    end = time.monotonic() + 5
+    while len(got) < 3 and time.monotonic() < end:
+        time.sleep(0.01)
+    assert got[1].status == pb.DECISION_OK and got[3].status == pb.DECISION_OK
+    assert backend.calls == 2, "the superseded frame must cost no compute"
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "superseded"}) == 1
+    engine.stop()
+
+
+def test_a_full_queue_refuses_at_once_and_stop_cancels_the_queue() -> None:
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(delay_s=0.2), registry, max_queue=2)
+    got: dict[str, pb.Decision] = {}
+    lock = threading.Lock()
+
+    def reply(d: pb.Decision) -> None:
+        with lock:
+            got[d.cart_id] = d
+
+    engine.submit(_observation(1, cart_id="c0"), reply)  # in flight
+    time.sleep(0.02)
+    for cart in ("c1", "c2", "c3"):
+        engine.submit(_observation(1, cart_id=cart), reply)
+    assert got["c3"].status == pb.DECISION_SERVER_ERROR and "overloaded" in got["c3"].error
+    assert engine.queued == 2
+    engine.stop()
+    assert {got[c].error for c in ("c1", "c2")} == {"server shutting down"}
+    assert got["c0"].status == pb.DECISION_OK, "the batch in flight finishes"
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "cancelled"}) == 2

@@ -48,11 +48,15 @@ def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: S
         fell_back = edge.wait(lambda: edge.mode in ("fallback", "fault"), STEP + DEADLINE + 2.0, "fallback")
         assert fell_back - killed < STEP + DEADLINE + 2.0
         faulted = edge.wait(lambda: edge.mode == "fault", 10 * STEP + 5, "the latched fault")
-        retreats = roller_targets(edge.cart, killed)
+        # A decision that was already on its way when the server died may still execute; from the
+        # first fallback on, only retreats reach the drives.
+        first_fallback = min(r.sent_mono for r in edge.recorder.records if r.command.reason is not None)
+        assert first_fallback >= killed
+        retreats = roller_targets(edge.cart, first_fallback - 0.001)
         assert retreats, "the drives received no fallback set-point"
         assert all(b < a for a, b in itertools.pairwise(retreats)), f"not all backward: {retreats}"
-        assert len(retreats) <= edge.config.supervisor.max_fallback_steps
-        assert not bends_changed(edge.cart, killed), "a fallback must not bend"
+        assert len(retreats) == edge.config.supervisor.max_fallback_steps
+        assert not bends_changed(edge.cart, first_fallback - 0.001), "a fallback must not bend"
         assert "exhausted" in edge.agent.supervisor.state.fault
         fault_reasons = {r.command.reason.value for r in edge.recorder.records if r.command.reason}
         assert fault_reasons & {"no_server", "deadline_miss"}

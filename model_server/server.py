@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import logging
 import threading
-from wsgiref.simple_server import WSGIServer
+import time
 
 import zenoh
+from fastapi import FastAPI
 from prometheus_client import CollectorRegistry
 
 from model_server.backends.base import Backend, create_backend
 from model_server.engine import Engine
+from model_server.http_api import create_app
 from model_server.zenoh_frontend import ZenohFrontend
 from services.config import ServerConfig
-from services.metrics import ServerMetrics, serve_metrics
+from services.metrics import ServerMetrics
 from services.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
@@ -42,14 +44,17 @@ class ModelServer:
         )
         self._session: zenoh.Session | None = None
         self._frontend: ZenohFrontend | None = None
-        self._http: WSGIServer | None = None
+        self._http: HttpServer | None = None
 
     def start(self) -> None:
         self.engine.start()
         self._session = open_session(self.config.zenoh)
         self._frontend = ZenohFrontend(self._session, self.engine, self.config.pool, self.config.server_id)
         if self.config.http_port:
-            self._http, _ = serve_metrics(self.registry, self.config.http_host, self.config.http_port)
+            self._http = HttpServer(
+                create_app(self.engine, self.registry), self.config.http_host, self.config.http_port
+            )
+            self._http.start()
         model = self.backend.model
         log.info(
             "server %s serving pool %r with %s %s (%s)",
@@ -69,7 +74,7 @@ class ModelServer:
             self._session.close()
             self._session = None
         if self._http is not None:
-            self._http.shutdown()
+            self._http.stop()
             self._http = None
 
     def run(self, stop: threading.Event) -> None:
@@ -78,3 +83,26 @@ class ModelServer:
             stop.wait()
         finally:
             self.close()
+
+
+class HttpServer:
+    """uvicorn serving the FastAPI app in a thread of this process (the engine is shared in memory)."""
+
+    def __init__(self, app: FastAPI, host: str, port: int) -> None:
+        import uvicorn
+
+        self._server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off"))
+        self._thread = threading.Thread(target=self._server.run, name="http", daemon=True)
+
+    def start(self, timeout_s: float = 10.0) -> None:
+        """Start and wait until it accepts connections. Raises ``RuntimeError`` if it does not."""
+        self._thread.start()
+        end = time.monotonic() + timeout_s
+        while not self._server.started:
+            if not self._thread.is_alive() or time.monotonic() > end:
+                raise RuntimeError("the HTTP server did not start: is the port already in use?")
+            time.sleep(0.01)
+
+    def stop(self) -> None:
+        self._server.should_exit = True
+        self._thread.join(timeout=5.0)

@@ -1,0 +1,129 @@
+"""The HTTP front end on a real uvicorn, driven by the official OpenAI client and by raw requests."""
+
+from __future__ import annotations
+
+import base64
+import json
+from collections.abc import Iterator
+
+import httpx
+import numpy as np
+import pytest
+from prometheus_client import CollectorRegistry
+
+from model_server.backends.reference import ReferenceBackend
+from model_server.decision_schema import ParsedDecision, parse_decision
+from model_server.engine import Engine
+from model_server.http_api import create_app
+from model_server.server import HttpServer
+from services.codec import encode_jpeg
+from services.metrics import ServerMetrics
+from services.processes import free_port
+
+pytestmark = pytest.mark.timeout(60)
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[str]:
+    registry = CollectorRegistry()
+    engine = Engine(ReferenceBackend(), "gpu-http", ServerMetrics(registry))
+    engine.start()
+    port = free_port()
+    http = HttpServer(create_app(engine, registry), "127.0.0.1", port)
+    http.start()
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        http.stop()
+        engine.stop()
+
+
+def _frame_b64() -> str:
+    from services.domain import Stage
+    from sim.phantom import Phantom
+
+    phantom = Phantom(3)
+    image = phantom.render(phantom.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(3)))
+    return base64.b64encode(encode_jpeg(image)).decode()
+
+
+def test_openai_client_gets_a_decision(server: str) -> None:
+    from openai import OpenAI
+
+    client = OpenAI(base_url=f"{server}/v1", api_key="unused", max_retries=0)
+    models = client.models.list()
+    assert [m.id for m in models.data] == ["reference-detector"]
+    completion = client.chat.completions.create(
+        model="reference-detector",
+        messages=[
+            {
+                "role": "user",
+                "content": [
+                    {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{_frame_b64()}"}},
+                    {
+                        "type": "text",
+                        "text": "Align the view with the duodenal papilla and advance to the papillary orifice.",
+                    },
+                ],
+            }
+        ],
+        extra_body={"stage": "entry"},
+    )
+    content = completion.choices[0].message.content
+    assert content is not None
+    parsed = parse_decision(content)
+    assert isinstance(parsed, ParsedDecision), parsed
+    assert parsed.target.value == "papilla"
+    extra = completion.model_extra or {}
+    assert extra["bilivla"]["status"] == "ok" and extra["bilivla"]["action"] == parsed.action.value
+    assert extra["bilivla"]["model"]["name"] == "reference-detector"
+
+
+def test_health_ready_metrics(server: str) -> None:
+    assert httpx.get(f"{server}/health").json() == {"status": "ok"}
+    ready = httpx.get(f"{server}/ready")
+    assert ready.status_code == 200 and ready.json()["status"] == "ready"
+    text = httpx.get(f"{server}/metrics").text
+    assert "bilivla_server_requests_total" in text and "bilivla_server_model_info" in text
+
+
+def _post(server: str, body: object) -> httpx.Response:
+    return httpx.post(
+        f"{server}/v1/chat/completions",
+        content=json.dumps(body),
+        headers={"content-type": "application/json"},
+        timeout=10,
+    )
+
+
+def _message(url: str, text: str = "go") -> list[dict[str, object]]:
+    return [
+        {"role": "user", "content": [{"type": "image_url", "image_url": {"url": url}}, {"type": "text", "text": text}]}
+    ]
+
+
+@pytest.mark.parametrize(
+    ("body", "status", "says"),
+    [
+        ({"messages": _message("data:image/jpeg;base64,AAAA")}, 422, "stage"),
+        ({"messages": _message("data:image/jpeg;base64,AAAA"), "stage": "duodenum"}, 422, "stage"),
+        ({"messages": _message("data:image/jpeg;base64,%%%"), "stage": "entry"}, 400, "base64"),
+        ({"messages": _message("https://example.org/frame.jpg"), "stage": "entry"}, 400, "not fetched"),
+        (
+            {
+                "messages": _message("data:image/jpeg;base64," + base64.b64encode(b"not a jpeg").decode()),
+                "stage": "entry",
+            },
+            400,
+            "JPEG",
+        ),
+        ({"messages": [{"role": "user", "content": "no image"}], "stage": "entry"}, 400, "exactly one image_url"),
+        ({"messages": [], "stage": "entry"}, 422, "messages"),
+        ({"messages": [{"role": "system", "content": "x"}], "stage": "lumen"}, 400, "no user message"),
+        ("not an object", 422, ""),
+    ],
+)
+def test_bad_input_is_a_clear_4xx(server: str, body: object, status: int, says: str) -> None:
+    response = _post(server, body)
+    assert response.status_code == status, response.text
+    assert says.lower() in response.json()["error"]["message"].lower()

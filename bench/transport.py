@@ -21,6 +21,7 @@ from services import keys
 from services.config import ZenohConfig
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
+from tests.sim_harness import decision
 
 
 def time_calls(fn: Callable[[], object], count: int, warmup: int = 20) -> list[float]:
@@ -72,17 +73,7 @@ class ZenohPair:
     @staticmethod
     def _answer(query: zenoh.Query) -> None:
         obs = pb.Observation.FromString(query.payload.to_bytes() if query.payload is not None else b"")
-        reply = pb.Decision(
-            cart_id=obs.cart_id,
-            epoch=obs.epoch,
-            seq=obs.seq,
-            status=pb.DECISION_OK,
-            target=pb.TARGET_PAPILLA,
-            bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2),
-            action=pb.ACTION_FORWARD,
-            model=pb.ModelRef(name="bench", version="1", digest="0"),
-        )
-        query.reply(query.key_expr, reply.SerializeToString(), express=True)
+        query.reply(query.key_expr, decision(obs).SerializeToString(), express=True)
         query.drop()
 
     def close(self) -> None:

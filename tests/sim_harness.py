@@ -126,12 +126,12 @@ def bends_changed(cart: Any, since: float) -> list[tuple[int, int]]:
 
 
 class ScriptedServer:
-    """A real queryable on the pool answering from a script: (delay_s, payload) per query."""
+    """A real queryable on the pool answering from a script: (delay_s, payload or None) per query."""
 
     def __init__(
         self,
         session: zenoh.Session,
-        script: Callable[[pb.Observation, int], list[tuple[float, bytes]]],
+        script: Callable[[pb.Observation, int], list[tuple[float, bytes | None]]],
         server_id: str = "scripted",
     ) -> None:
         import threading
@@ -152,7 +152,8 @@ class ScriptedServer:
             try:
                 for delay, payload in self.script(obs, n):
                     time.sleep(delay)
-                    query.reply(key, payload)
+                    if payload is not None:  # None: only hold the query open that long
+                        query.reply(key, payload)
             finally:
                 query.drop()
 
@@ -164,6 +165,7 @@ class ScriptedServer:
 
 
 def decision(obs: pb.Observation, action: pb.Action = pb.ACTION_FORWARD, **changes: Any) -> pb.Decision:
+    """A valid Decision echoing ``obs``; ``changes`` override fields (messages are copied in)."""
     d = pb.Decision(
         cart_id=obs.cart_id,
         epoch=obs.epoch,
@@ -175,5 +177,8 @@ def decision(obs: pb.Observation, action: pb.Action = pb.ACTION_FORWARD, **chang
         model=pb.ModelRef(name="scripted", version="1", digest="0"),
     )
     for key, value in changes.items():
-        setattr(d, key, value)
+        if isinstance(value, pb.BoundingBox | pb.ModelRef):
+            getattr(d, key).CopyFrom(value)
+        else:
+            setattr(d, key, value)
     return d

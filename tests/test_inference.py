@@ -14,6 +14,7 @@ from edge_agent.inference import InferenceClient
 from protos import pb
 from services import keys
 from services.domain import Action, FallbackReason
+from tests.sim_harness import decision
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -21,22 +22,7 @@ DEADLINE = 0.2
 
 
 def _good(obs: pb.Observation, **changes: object) -> pb.Decision:
-    decision = pb.Decision(
-        cart_id=obs.cart_id,
-        epoch=obs.epoch,
-        seq=obs.seq,
-        status=pb.DECISION_OK,
-        target=pb.TARGET_PAPILLA,
-        bbox=pb.BoundingBox(x=0.4, y=0.4, w=0.2, h=0.2),
-        action=pb.ACTION_FORWARD,
-        model=pb.ModelRef(name="test", version="1", digest="00"),
-    )
-    for key, value in changes.items():
-        if isinstance(value, pb.BoundingBox | pb.ModelRef):
-            getattr(decision, key).CopyFrom(value)
-        else:
-            setattr(decision, key, value)
-    return decision
+    return decision(obs, **changes)  # type: ignore[arg-type]
 
 
 class FakeServer:

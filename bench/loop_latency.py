@@ -77,7 +77,9 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
     frame = endoscope_like_frame()
     channel = f"bench-{uuid.uuid4().hex}"
     can_config = CanConfig(channel=channel)
-    cart = SimulatedCart(can_config)
+    # The simulated drives' motion thread at 200 Hz rather than 1 kHz: it shares this process's GIL
+    # with the code being measured, and a real cart's drives take no CPU of the edge at all.
+    cart = SimulatedCart(can_config, step_period_s=0.005)
     cart.start()
     motors = CanopenMotorBus(can_config)
     motors.connect()
@@ -296,7 +298,8 @@ def bench_deadline_miss(trials: int, deadline_s: float = 0.1) -> dict[str, Any]:
     from edge_agent.records import StepRecord
 
     camera = ToggleCamera(endoscope_like_frame(), contact_frame())
-    agent, cart, close = _agent(lambda obs, n: [], camera, deadline_s, 5.0)  # a server that never answers
+    # A server that takes every query and never answers it: only the deadline ends the wait.
+    agent, cart, close = _agent(lambda obs, n: [(deadline_s + 0.2, None)], camera, deadline_s, 5.0)
     recorder = _Records()
     agent.subscribers.append(recorder)
     records: list[StepRecord] = recorder.records

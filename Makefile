@@ -21,7 +21,7 @@ demo: setup
 
 ## The whole test suite (unit, integration on loopback Zenoh and virtual CAN, the demo itself).
 test: setup
-	$(PY) -m pytest -q
+	HF_HUB_OFFLINE=1 $(PY) -m pytest -q
 
 lint: setup
 	$(VENV)/bin/ruff check .

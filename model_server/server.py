@@ -32,7 +32,7 @@ class ModelServer:
         self.config = config
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = ServerMetrics(self.registry)
-        self.backend = backend if backend is not None else create_backend(config.backend)
+        self.backend = backend if backend is not None else create_backend(config.backend, **config.backend_options())
         self.backend.load()
         self.engine = Engine(
             self.backend,

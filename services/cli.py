@@ -127,7 +127,9 @@ def router(
 @app.command()
 def serve(
     config: ConfigOpt = None,
-    backend: Annotated[str | None, typer.Option(help="Backend by name (reference).")] = None,
+    backend: Annotated[str | None, typer.Option(help="Backend by name: reference or qwen-vl.")] = None,
+    model: Annotated[str | None, typer.Option(help="qwen-vl: checkpoint directory (safetensors).")] = None,
+    adapter: Annotated[str | None, typer.Option(help="qwen-vl: LoRA adapter directory.")] = None,
     server_id: Annotated[str | None, typer.Option("--server-id", help="This server's id.")] = None,
     pool: Annotated[str | None, typer.Option(help="Inference pool to serve.")] = None,
     connect: ConnectOpt = None,
@@ -142,7 +144,14 @@ def serve(
     from model_server.server import ModelServer
     from services.zenoh_session import ZenohConnectError
 
-    direct = {"backend": backend, "server_id": server_id, "pool": pool, "http_port": http_port}
+    direct = {
+        "backend": backend,
+        "model": model,
+        "adapter": adapter,
+        "server_id": server_id,
+        "pool": pool,
+        "http_port": http_port,
+    }
     conf: cfg.ServerConfig = _load(config, cfg.ServerConfig, set_, **direct, **_zenoh_overrides(mode, connect))
     stop = _stop_event()
     try:
@@ -274,6 +283,24 @@ def demo(
         typer.echo(format_report(report))
     if not report["ok"]:
         raise typer.Exit(1)
+
+
+model_app = typer.Typer(help="Model checkpoints: build the tiny test checkpoint.", no_args_is_help=True)
+app.add_typer(model_app, name="model")
+
+
+@model_app.command("init-tiny")
+def model_init_tiny(
+    out: Annotated[Path, typer.Argument(help="Directory for the tiny Qwen3-VL checkpoint.")],
+    adapter: Annotated[Path | None, typer.Option(help="Also write a matching LoRA adapter here.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the random weights.")] = 0,
+) -> None:
+    """Build, offline, a tiny random Qwen3-VL (a few MB) whose tokenizer and image settings match
+    Qwen3-VL-8B's, for tests and laptops: `bilivla serve --backend qwen-vl --model OUT`."""
+    from model_server.backends.tiny_qwen import init_tiny
+
+    init_tiny(out, adapter, seed=seed)
+    typer.echo(f"tiny Qwen3-VL written to {out}" + (f", LoRA adapter to {adapter}" if adapter else ""))
 
 
 def main() -> None:

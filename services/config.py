@@ -174,8 +174,14 @@ class EdgeConfig:
 class ServerConfig:
     server_id: str = "server-1"
     pool: str = "default"
-    # Backend by name: reference (the classical baseline); qwen-vl comes with the VLA.
+    # Backend by name: reference (the classical baseline) or qwen-vl (a local Qwen-VL checkpoint).
     backend: str = "reference"
+    # qwen-vl: the checkpoint directory (safetensors, loaded offline) and an optional LoRA adapter.
+    model: str = ""
+    adapter: str = ""
+    # qwen-vl: "cuda", "cpu" or empty for CUDA when available; dtype empty for bf16 on CUDA, fp32 on CPU.
+    device: str = ""
+    dtype: str = ""
     # Largest micro-batch the engine hands the backend at once.
     max_batch_size: int = 8
     # How long the engine waits to fill a batch once a request is queued, seconds.
@@ -190,6 +196,19 @@ class ServerConfig:
     def validate(self) -> None:
         self.zenoh.validate()
         _positive(self, "max_batch_size", "max_queue")
+        if self.backend == "qwen-vl" and not self.model:
+            raise ConfigError("backend 'qwen-vl' needs model = the checkpoint directory (--model DIR)")
+
+    def backend_options(self) -> dict[str, object]:
+        """Constructor arguments of the chosen backend."""
+        if self.backend != "qwen-vl":
+            return {}
+        return {
+            "model_dir": self.model,
+            "adapter_dir": self.adapter or None,
+            "device": self.device or None,
+            "dtype": self.dtype or None,
+        }
 
 
 @dataclass

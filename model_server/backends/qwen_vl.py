@@ -1,0 +1,332 @@
+"""``qwen-vl``: BiliVLA (Qwen3-VL + LoRA) through transformers and peft, with grammar-constrained decoding.
+
+Loading is offline and safetensors-only (``trust_remote_code`` off). Preprocessing is the checkpoint's
+own image processor on the frame as sent (640×480 BGR → RGB): on Qwen3-VL (patch 16, merge 2) that is
+300 image tokens. The prompt is ``model_server.prompt.build_prompt(stage)`` as a user turn with the image.
+
+Decoding walks ``DecisionGrammar``: where the grammar allows one continuation only (the JSON scaffold,
+``.000`` after a leading 1) its tokens are appended to the next forward pass instead of costing one pass
+each; where it branches (target, digits, action) only tokens the grammar allows can be chosen (greedy).
+The forced prefix ``{"target":"`` is part of the prefill. A batch is left-padded; rows advance by
+chunks of different lengths, so positions (M-RoPE) are given explicitly from each row's real-token
+count, and padding inside a chunk is masked out.
+
+Raises ``BackendError`` when the checkpoint cannot be loaded (missing directory, no safetensors).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import torch
+from PIL import Image
+
+from model_server.backends.base import Backend, BackendError, BackendRequest, BackendResult, ModelInfo
+from model_server.decision_schema import DecisionGrammar, FormatFailure, GrammarState, parse_decision
+from model_server.prompt import PROMPT_VERSION, build_prompt
+
+IMAGE_PAD = "<|image_pad|>"
+
+
+@dataclass(slots=True)
+class DecodeStats:
+    """What the last ``infer_batch`` cost: forward passes for the batch and tokens per request."""
+
+    forward_passes: int = 0
+    generated_tokens: list[int] = field(default_factory=list)
+    image_tokens: list[int] = field(default_factory=list)
+    prefill_s: float = 0.0
+    decode_s: float = 0.0
+
+
+@dataclass(slots=True)
+class _Row:
+    state: GrammarState | None
+    tokens: list[int]
+    real_length: int
+    done: bool = False
+    error: str = ""
+
+
+def _weight_files(directory: Path) -> list[Path]:
+    return sorted(directory.glob("*.safetensors"))
+
+
+def _check_checkpoint(directory: Path, what: str) -> None:
+    if not directory.is_dir():
+        raise BackendError(f"{what} directory {str(directory)!r} does not exist: check the path")
+    if not _weight_files(directory):
+        others = sorted(p.name for p in directory.iterdir() if p.suffix in {".bin", ".pt", ".pth", ".ckpt"})
+        found = f" (found {', '.join(others)}: convert them to safetensors)" if others else ""
+        raise BackendError(f"{what} directory {str(directory)!r} has no .safetensors weights{found}")
+
+
+class QwenVLBackend(Backend):
+    """A local Qwen-VL checkpoint, optionally with LoRA adapters (one active at a time)."""
+
+    name = "qwen-vl"
+
+    def __init__(
+        self,
+        model_dir: str,
+        adapter_dir: str | None = None,
+        device: str | None = None,
+        dtype: str | None = None,
+        max_new_tokens: int = 64,
+    ) -> None:
+        self.model_dir = Path(model_dir)
+        self.adapter_dirs: dict[str, Path] = {}
+        self._initial_adapter = Path(adapter_dir) if adapter_dir else None
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        default_dtype = "bfloat16" if self.device.type == "cuda" else "float32"
+        self.dtype: torch.dtype = getattr(torch, dtype or default_dtype)
+        self.max_new_tokens = max_new_tokens
+        self.active_adapter: str | None = None
+        self.last_stats = DecodeStats()
+        self.load_s = 0.0
+        self._model: Any = None
+        self._info: ModelInfo | None = None
+
+    # --- loading ------------------------------------------------------------------------------
+
+    def load(self) -> None:
+        if self._model is not None:
+            return
+        from transformers import AutoImageProcessor, AutoModelForImageTextToText, AutoTokenizer
+
+        started = time.perf_counter()
+        _check_checkpoint(self.model_dir, "model")
+        options: dict[str, Any] = {"trust_remote_code": False, "local_files_only": True}
+        try:
+            model: Any = AutoModelForImageTextToText.from_pretrained(
+                str(self.model_dir), use_safetensors=True, dtype=self.dtype, **options
+            )
+            self.tokenizer: Any = AutoTokenizer.from_pretrained(str(self.model_dir), **options)
+            # AutoProcessor would build Qwen3VLProcessor, whose video-processor check needs torchvision;
+            # serving needs only the image processor and the tokenizer, loaded from the same files.
+            self.image_processor: Any = AutoImageProcessor.from_pretrained(str(self.model_dir), **options)
+        except (OSError, ValueError) as exc:
+            raise BackendError(f"cannot load the checkpoint in {str(self.model_dir)!r}: {exc}") from exc
+        self._model = model.to(self.device).eval()
+        self.image_token_id = int(cast(int, self.tokenizer.convert_tokens_to_ids(IMAGE_PAD)))
+        self.chat_template = self.tokenizer.chat_template or self._read_chat_template()
+        self.grammar = DecisionGrammar()
+        self._prepare_vocabulary()
+        if self._initial_adapter is not None:
+            self.load_adapter(str(self._initial_adapter), "default")
+        self.load_s = time.perf_counter() - started
+
+    def _read_chat_template(self) -> str:
+        path = self.model_dir / "chat_template.jinja"
+        if not path.is_file():
+            raise BackendError(f"no chat template in {str(self.model_dir)!r} (chat_template.jinja)")
+        return path.read_text()
+
+    def _prepare_vocabulary(self) -> None:
+        """Token strings that can occur in a decision at all (the rest is masked out for good)."""
+        alphabet = set(self.grammar.alphabet)
+        special = set(self.tokenizer.all_special_ids)
+        self._candidates: list[tuple[int, str]] = []
+        for token_id in range(len(self.tokenizer)):
+            if token_id in special:
+                continue
+            text = self.tokenizer.decode([token_id])
+            if text and set(text) <= alphabet:
+                self._candidates.append((token_id, text))
+        self._mask_cache: dict[GrammarState, tuple[torch.Tensor, list[str]]] = {}
+
+    def load_adapter(self, adapter_dir: str, name: str) -> None:
+        """Add a LoRA adapter under ``name`` and make it active; raises ``BackendError``."""
+        from peft import PeftModel
+
+        path = Path(adapter_dir)
+        _check_checkpoint(path, "adapter")
+        try:
+            if self.adapter_dirs:
+                self._model.load_adapter(str(path), adapter_name=name, is_trainable=False)
+            else:
+                self._model = PeftModel.from_pretrained(self._model, str(path), adapter_name=name, is_trainable=False)
+        except (OSError, ValueError, KeyError) as exc:
+            raise BackendError(f"cannot load the adapter in {adapter_dir!r}: {exc}") from exc
+        self._model.eval()
+        self.adapter_dirs[name] = path
+        self.set_adapter(name)
+
+    def set_adapter(self, name: str) -> None:
+        if name not in self.adapter_dirs:
+            raise BackendError(f"unknown adapter {name!r} (loaded: {', '.join(self.adapter_dirs) or 'none'})")
+        self._model.set_adapter(name)
+        self.active_adapter = name
+        self._info = None
+
+    def hotswap_adapter(self, adapter_dir: str) -> None:
+        """Replace the active adapter's weights in place (same target layers and rank); else load it anew."""
+        from peft.utils.hotswap import hotswap_adapter
+
+        if self.active_adapter is None:
+            self.load_adapter(adapter_dir, "default")
+            return
+        _check_checkpoint(Path(adapter_dir), "adapter")
+        try:
+            hotswap_adapter(self._model, adapter_dir, adapter_name=self.active_adapter, torch_device=str(self.device))
+        except (ValueError, RuntimeError):  # shapes or targets differ: a separate adapter
+            self.load_adapter(adapter_dir, f"adapter-{len(self.adapter_dirs)}")
+            return
+        self.adapter_dirs[self.active_adapter] = Path(adapter_dir)
+        self._info = None
+
+    @property
+    def model(self) -> ModelInfo:
+        if self._info is None:
+            digest = hashlib.sha256()
+            files = _weight_files(self.model_dir)
+            if self.active_adapter is not None:
+                adapter = self.adapter_dirs[self.active_adapter]
+                files += [*_weight_files(adapter), adapter / "adapter_config.json"]
+            for path in files:
+                digest.update(path.name.encode())
+                with path.open("rb") as stream:
+                    while block := stream.read(1 << 20):
+                        digest.update(block)
+            version = PROMPT_VERSION + (f"+{self.active_adapter}" if self.active_adapter else "")
+            self._info = ModelInfo(name=self.model_dir.name, version=version, digest=digest.hexdigest())
+        return self._info
+
+    # --- inference ----------------------------------------------------------------------------
+
+    def encode(self, request: BackendRequest) -> tuple[list[int], dict[str, torch.Tensor]]:
+        """Prompt token ids (image pads expanded, forced prefix appended) and the image tensors."""
+        rgb = Image.fromarray(np.ascontiguousarray(request.image[:, :, ::-1]))
+        vision = self.image_processor(images=[rgb], return_tensors="pt")
+        merge = int(self.image_processor.merge_size)
+        image_tokens = int(vision["image_grid_thw"][0].prod()) // (merge * merge)
+        messages = [
+            {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": build_prompt(request.stage)}]}
+        ]
+        text: str = self.tokenizer.apply_chat_template(
+            messages, chat_template=self.chat_template, add_generation_prompt=True, tokenize=False
+        )
+        text = text.replace(IMAGE_PAD, IMAGE_PAD * image_tokens, 1)
+        ids = self.tokenizer.encode(text, add_special_tokens=False)
+        ids += self.tokenizer.encode(self.grammar.forced_text(self.grammar.start), add_special_tokens=False)
+        return ids, dict(vision)
+
+    def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+        if self._model is None:
+            self.load()
+        if not requests:
+            return []
+        with torch.inference_mode():
+            return self._decode(requests)
+
+    def _allowed(self, state: GrammarState) -> tuple[torch.Tensor, list[str]]:
+        cached = self._mask_cache.get(state)
+        if cached is None:
+            pairs = [(i, s) for i, s in self._candidates if self.grammar.advance(state, s) is not None]
+            ids = torch.tensor([i for i, _ in pairs], dtype=torch.long, device=self.device)
+            cached = self._mask_cache[state] = (ids, [s for _, s in pairs])
+        return cached
+
+    def _forward(self, **inputs: Any) -> Any:
+        return self._model(use_cache=True, return_dict=True, **inputs)
+
+    def _decode(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+        stats = DecodeStats()
+        started = time.perf_counter()
+        encoded = [self.encode(r) for r in requests]
+        pad_id = int(self.tokenizer.pad_token_id)
+        width = max(len(ids) for ids, _ in encoded)
+        input_ids = torch.full((len(requests), width), pad_id, dtype=torch.long)
+        attention = torch.zeros((len(requests), width), dtype=torch.long)
+        for index, (ids, _) in enumerate(encoded):
+            input_ids[index, width - len(ids) :] = torch.tensor(ids)
+            attention[index, width - len(ids) :] = 1
+        mm_types = (input_ids == self.image_token_id).long()
+        stats.image_tokens = mm_types.sum(dim=1).tolist()
+        pixel_values = torch.cat([v["pixel_values"] for _, v in encoded]).to(self.device, self.dtype)
+        grid = torch.cat([v["image_grid_thw"] for _, v in encoded]).to(self.device)
+        input_ids, attention, mm_types = input_ids.to(self.device), attention.to(self.device), mm_types.to(self.device)
+        core = self._model.get_base_model() if hasattr(self._model, "get_base_model") else self._model
+        positions, deltas = core.model.get_rope_index(
+            input_ids, mm_token_type_ids=mm_types, image_grid_thw=grid, attention_mask=attention
+        )
+        out = self._forward(
+            input_ids=input_ids,
+            attention_mask=attention,
+            position_ids=positions,
+            pixel_values=pixel_values,
+            image_grid_thw=grid,
+            mm_token_type_ids=mm_types,
+        )
+        stats.forward_passes = 1
+        stats.prefill_s = time.perf_counter() - started
+        cache, logits = out.past_key_values, out.logits[:, -1, :]
+        start = self.grammar.advance(self.grammar.start, self.grammar.forced_text(self.grammar.start))
+        rows = [_Row(state=start, tokens=[], real_length=len(ids)) for ids, _ in encoded]
+        while True:
+            chunks = [self._step(row, logits[i]) for i, row in enumerate(rows)]
+            if all(row.done for row in rows):
+                break
+            length = max(len(c) for c in chunks)
+            step_ids = torch.full((len(rows), length), pad_id, dtype=torch.long)
+            step_mask = torch.zeros((len(rows), length), dtype=torch.long)
+            step_pos = torch.zeros((len(rows), length), dtype=torch.long)
+            for i, (row, chunk) in enumerate(zip(rows, chunks, strict=True)):
+                step_ids[i, : len(chunk)] = torch.tensor(chunk, dtype=torch.long)
+                step_mask[i, : len(chunk)] = 1
+                step_pos[i] = torch.arange(length) + row.real_length + int(deltas[i])
+                row.real_length += len(chunk)
+            attention = torch.cat([attention, step_mask.to(self.device)], dim=1)
+            out = self._forward(
+                input_ids=step_ids.to(self.device),
+                attention_mask=attention,
+                position_ids=step_pos.to(self.device).unsqueeze(0).expand(3, -1, -1),
+                cache=cache,
+            )
+            stats.forward_passes += 1
+            cache = out.past_key_values
+            last = torch.tensor([max(len(c), 1) - 1 for c in chunks], device=self.device)
+            logits = out.logits[torch.arange(len(rows), device=self.device), last]
+        stats.decode_s = time.perf_counter() - started - stats.prefill_s
+        stats.generated_tokens = [len(row.tokens) for row in rows]
+        self.last_stats = stats
+        return [self._result(row) for row in rows]
+
+    def _step(self, row: _Row, logits: torch.Tensor) -> list[int]:
+        """Choose this row's next free token from ``logits`` and return it with the forced run after it."""
+        if row.done or row.state is None:
+            return []
+        if len(row.tokens) >= self.max_new_tokens:
+            row.done, row.error = True, f"no complete decision within {self.max_new_tokens} tokens"
+            return []
+        ids, texts = self._allowed(row.state)
+        if len(ids) == 0:
+            row.done, row.error = True, "the vocabulary cannot continue the decision here"
+            return []
+        best = int(torch.argmax(logits[ids].float()))
+        row.state = self.grammar.advance(row.state, texts[best])
+        chunk = [int(ids[best])]
+        if row.state is not None:
+            forced = self.grammar.forced_text(row.state)
+            if forced:
+                chunk += self.tokenizer.encode(forced, add_special_tokens=False)
+                row.state = self.grammar.advance(row.state, forced)
+        row.tokens += chunk
+        if row.state is None or self.grammar.is_complete(row.state):
+            row.done = True
+        return chunk
+
+    def _result(self, row: _Row) -> BackendResult:
+        raw = self.grammar.forced_text(self.grammar.start) + str(self.tokenizer.decode(row.tokens))
+        if row.error:
+            return BackendResult(ok=False, raw_output=raw, error=row.error)
+        parsed = parse_decision(raw)
+        if isinstance(parsed, FormatFailure):
+            return BackendResult(ok=False, raw_output=raw, error=parsed.reason)
+        return BackendResult(ok=True, target=parsed.target, box=parsed.box, action=parsed.action, raw_output=raw)

@@ -1,0 +1,104 @@
+"""The qwen-vl backend on a tiny random Qwen3-VL built offline: same code path as a real checkpoint."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from transformers import Qwen3VLForConditionalGeneration
+
+from model_server.backends.base import BackendError, BackendRequest
+from model_server.backends.qwen_vl import QwenVLBackend
+from model_server.backends.tiny_qwen import init_tiny, save_tiny_adapter
+from model_server.decision_schema import ParsedDecision, parse_decision
+from services.domain import Stage
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    root = tmp_path_factory.mktemp("tiny-qwen")
+    init_tiny(root / "model", root / "adapter-a", seed=0)
+    base = Qwen3VLForConditionalGeneration.from_pretrained(root / "model", local_files_only=True)
+    save_tiny_adapter(base, root / "adapter-b", seed=7)  # same base and targets, other weights
+    return root / "model", root / "adapter-a", root / "adapter-b"
+
+
+@pytest.fixture(scope="module")
+def backend(checkpoint: tuple[Path, Path, Path]) -> QwenVLBackend:
+    model_dir, _, _ = checkpoint
+    loaded = QwenVLBackend(str(model_dir), device="cpu")
+    loaded.load()
+    return loaded
+
+
+def frames(count: int, seed: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(count)]
+
+
+def requests_for(images: list[np.ndarray]) -> list[BackendRequest]:
+    stages = list(Stage)
+    return [BackendRequest(img, stages[i % 3], stages[i % 3].instruction) for i, img in enumerate(images)]
+
+
+def test_every_answer_is_a_valid_decision(backend: QwenVLBackend) -> None:
+    results = backend.infer_batch(requests_for(frames(6, seed=1)))
+    assert len(results) == 6
+    for result in results:
+        assert result.ok, result.error
+        assert isinstance(parse_decision(result.raw_output), ParsedDecision)
+        assert result.box is not None and result.box.is_valid()
+    stats = backend.last_stats
+    assert stats.image_tokens == [300] * 6
+    assert stats.forward_passes < min(stats.generated_tokens)
+
+
+def test_batch_equals_one_by_one(backend: QwenVLBackend) -> None:
+    requests = requests_for(frames(3, seed=2))
+    batched = backend.infer_batch(requests)
+    single = [backend.infer_batch([r])[0] for r in requests]
+    assert [r.raw_output for r in batched] == [r.raw_output for r in single]
+
+
+def test_model_info_names_checkpoint_and_digest(backend: QwenVLBackend, checkpoint: tuple[Path, Path, Path]) -> None:
+    info = backend.model
+    assert info.name == checkpoint[0].name
+    assert len(info.digest) == 64
+
+
+@pytest.mark.slow
+def test_adapters_load_switch_and_hotswap(checkpoint: tuple[Path, Path, Path]) -> None:
+    model_dir, adapter_a, adapter_b = checkpoint
+    backend = QwenVLBackend(str(model_dir), adapter_dir=str(adapter_a), device="cpu")
+    backend.load()
+    request = requests_for(frames(1, seed=3))
+    digest_a = backend.model.digest
+    out_a = backend.infer_batch(request)[0]
+    backend.load_adapter(str(adapter_b), "b")
+    assert backend.active_adapter == "b" and backend.model.digest != digest_a
+    out_b = backend.infer_batch(request)[0]
+    assert out_a.ok and out_b.ok
+    backend.set_adapter("default")
+    assert backend.infer_batch(request)[0].raw_output == out_a.raw_output
+    assert backend.model.digest == digest_a
+    backend.hotswap_adapter(str(adapter_b))  # same targets and rank: weights swapped in place
+    assert backend.infer_batch(request)[0].raw_output == out_b.raw_output
+    with pytest.raises(BackendError, match="unknown adapter"):
+        backend.set_adapter("nope")
+
+
+def test_missing_directory_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(BackendError, match="does not exist"):
+        QwenVLBackend(str(tmp_path / "absent")).load()
+
+
+def test_bin_weights_are_refused(tmp_path: Path) -> None:
+    (tmp_path / "config.json").write_text("{}")
+    (tmp_path / "pytorch_model.bin").write_bytes(b"\0")
+    with pytest.raises(BackendError, match=r"no \.safetensors.*pytorch_model\.bin"):
+        QwenVLBackend(str(tmp_path)).load()

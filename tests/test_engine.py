@@ -71,6 +71,14 @@ def _observation(seq: int, deadline_s: float = 0.5, cart_id: str = "cart-1") -> 
     )
 
 
+def _wait_taken(engine: Engine) -> None:
+    """Until the worker has taken everything queued (the backend is then busy with it)."""
+    end = time.monotonic() + 5
+    while engine.queued and time.monotonic() < end:
+        time.sleep(0.001)
+    assert engine.queued == 0
+
+
 def _engine(backend: Backend, registry: CollectorRegistry, **kwargs: object) -> Engine:
     engine = Engine(backend, "gpu-1", ServerMetrics(registry), **kwargs)  # type: ignore[arg-type]
     engine.start()
@@ -109,10 +117,10 @@ def test_engine_batches_across_carts_and_drops_expired() -> None:
         with lock:
             got[d.seq] = d
 
-    engine.submit(_observation(0), reply)  # occupies the backend for 100 ms
-    time.sleep(0.02)
+    engine.submit(_observation(0, cart_id="first"), reply)  # occupies the backend for 100 ms
+    _wait_taken(engine)
     for seq in range(1, 6):
-        engine.submit(_observation(seq, cart_id=f"cart-{seq}"), reply)
+        engine.submit(_observation(seq, cart_id=f"other-{seq}"), reply)
     engine.submit(_observation(99, deadline_s=0.03, cart_id="cart-99"), reply)  # expires during the first batch
     end = time.monotonic() + 5
     while len(got) < 7 and time.monotonic() < end:
@@ -131,7 +139,7 @@ def test_format_failure_and_bad_jpeg_are_explicit() -> None:
     engine = _engine(ScriptedBackend(fail_every=1), registry)
     got: list[pb.Decision] = []
     engine.submit(_observation(1), got.append)
-    bad = _observation(2)
+    bad = _observation(2, cart_id="cart-2")  # another cart: the same one would supersede seq 1
     bad.jpeg = b"not a jpeg"
     engine.submit(bad, got.append)
     end = time.monotonic() + 5
@@ -201,7 +209,7 @@ def test_a_newer_frame_replaces_the_queued_one_of_the_same_cart() -> None:
     engine = _engine(backend, registry)
     got: dict[int, pb.Decision] = {}
     engine.submit(_observation(1, cart_id="cart-a"), lambda d: got.__setitem__(d.seq, d))  # in flight
-    time.sleep(0.02)
+    _wait_taken(engine)
     engine.submit(_observation(2, cart_id="cart-b"), lambda d: got.__setitem__(d.seq, d))  # queued
     engine.submit(_observation(3, cart_id="cart-b"), lambda d: got.__setitem__(d.seq, d))  # replaces 2
     assert got[2].status == pb.DECISION_DEADLINE_EXCEEDED and "superseded" in got[2].error
@@ -225,7 +233,7 @@ def test_a_full_queue_refuses_at_once_and_stop_cancels_the_queue() -> None:
             got[d.cart_id] = d
 
     engine.submit(_observation(1, cart_id="c0"), reply)  # in flight
-    time.sleep(0.02)
+    _wait_taken(engine)
     for cart in ("c1", "c2", "c3"):
         engine.submit(_observation(1, cart_id=cart), reply)
     assert got["c3"].status == pb.DECISION_SERVER_ERROR and "overloaded" in got["c3"].error

@@ -104,6 +104,11 @@ class _Watcher:
             sub.undeclare()
 
 
+def _is_model_step(e: pb.ExecutedDecision) -> bool:
+    """Whether the command came from a model request (a decision, or a request that took time)."""
+    return e.decision_latency_s > 0 or e.HasField("decision")
+
+
 def _percentile(values: list[float], q: float) -> float:
     if not values:
         return float("nan")
@@ -112,7 +117,7 @@ def _percentile(values: list[float], q: float) -> float:
 
 
 def _stage_summary(stage: Stage, executed: list[pb.ExecutedDecision], success: bool, fault: str) -> dict[str, Any]:
-    steps = [e for e in executed if e.decision_latency_s > 0 or e.HasField("decision")]
+    steps = [e for e in executed if _is_model_step(e)]
     latencies = [e.decision_latency_s * 1000 for e in steps if e.HasField("decision")]
     fallbacks = Counter(PB_TO_REASON[e.reason].value for e in executed if e.reason in PB_TO_REASON)
     actions = Counter(PB_TO_ACTION[e.executed_action].value for e in executed if e.executed_action in PB_TO_ACTION)
@@ -256,7 +261,7 @@ def _run_stage(link: CartLink, watcher: _Watcher, stage: Stage, options: DemoOpt
     while True:
         with watcher.lock:
             truth = watcher.latest_truth
-            steps = sum(1 for e in watcher.executed[start:] if e.decision_latency_s > 0 or e.HasField("decision"))
+            steps = sum(1 for e in watcher.executed[start:] if _is_model_step(e))
             if len(watcher.executed) != seen:
                 seen = len(watcher.executed)
                 last_progress = time.monotonic()
@@ -284,7 +289,7 @@ def write_gif(path: Path, executed: list[pb.ExecutedDecision], frames: dict[int,
     images = []
     for e in executed:
         jpeg = frames.get(e.seq)
-        if jpeg is None or not (e.decision_latency_s > 0 or e.HasField("decision")):
+        if jpeg is None or not _is_model_step(e):
             continue
         image = decode_jpeg(jpeg)
         decision = e.decision if e.HasField("decision") else None

@@ -48,6 +48,7 @@ from services.domain import (
     Stage,
     Target,
 )
+from tests.test_kinematics import configs as kinematics_configs
 
 SETTINGS = SupervisorSettings()  # max 4 retreats, 2.0 rad; insertion 0.4 rad; step limit 0.5 rad
 EPOCH, SEQ = 3, 7
@@ -640,16 +641,7 @@ settings_strategy = st.one_of(
     ),
     st.builds(
         SupervisorSettings,
-        st.builds(
-            KinematicsConfig,
-            bend_step_rad=st.floats(0.0, 0.5),
-            insertion_step_rad=st.floats(0.01, 1.0),
-            theta_x_limit_rad=st.floats(0.0, 1.5),
-            theta_y_limit_rad=st.floats(0.0, 1.5),
-            theta_z_min_rad=st.floats(-3.0, 0.0),
-            theta_z_max_rad=st.floats(0.0, 5.0),
-            max_step_rad=st.floats(0.01, 1.0),
-        ),
+        kinematics_configs,
         st.builds(
             SupervisorConfig,
             max_fallback_steps=st.integers(0, 6),

@@ -81,7 +81,6 @@ MASTER_NMT_OPERATIONAL = 0x05  # the state byte of the master's heartbeat
 # How often the receive thread checks whether it should stop: bounds how long close() takes.
 _NOTIFIER_CYCLE_S = 0.05
 # SDO timeout once a drive has answered its first request.
-_SDO_TIMEOUT_S = 0.3
 _OPERATION_ENABLED = "OPERATION ENABLED"
 
 # The controlword that moves a drive one step from each state towards OPERATION ENABLED (CiA 402
@@ -665,7 +664,7 @@ class CanopenMotorBus(MotorBus):
         sdo.RESPONSE_TIMEOUT = config.connect_timeout_s  # a drive that just powered up may be slow
         with _translate("reading its device type (0x1000)", spec):
             device_type = sdo[0x1000].raw
-        sdo.RESPONSE_TIMEOUT = _SDO_TIMEOUT_S
+        sdo.RESPONSE_TIMEOUT = config.sdo_timeout_s
         if device_type & 0xFFFF != CIA402_PROFILE:
             raise MotorError(
                 f"{spec.label} is not a CiA 402 drive (device type 0x{device_type:08X}): check its node id"

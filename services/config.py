@@ -86,6 +86,8 @@ class CanConfig:
     sync_period_s: float = 0.01
     # How long to wait for each drive when connecting before naming it as silent.
     connect_timeout_s: float = 2.0
+    # Time a drive has to answer each SDO while the master configures it.
+    sdo_timeout_s: float = 0.3
     drives: tuple[DriveSpec, ...] = DEFAULT_DRIVES
     # socketcand server for interface = "socketcand": a CAN bus served over TCP (the simulator's
     # sim.can_gateway on loopback, or socketcand on a remote CAN host).

@@ -51,8 +51,8 @@ class DemoOptions:
 # The simulated drives and the CANopen master share one Python process (and, in CI, two cores with
 # the router, the server and the test runner), so the heartbeat watch is given a 100 ms period
 # (quick stop after 300 ms of silence) instead of a real cart's 50 ms, where the heartbeat comes
-# from the kernel and the watch from the drive's firmware.
-SIM_CAN_ARGS = ["--set", "can.heartbeat_period_s=0.1"]
+# from the kernel and the watch from the drive's firmware; each configuration SDO gets 1 s, not 0.3 s.
+SIM_CAN_ARGS = ["--set", "can.heartbeat_period_s=0.1", "--set", "can.sdo_timeout_s=1.0"]
 
 
 def stage_succeeded(stage: Stage, truth: pb.SimTruth, last_action: int = pb.ACTION_UNSPECIFIED) -> bool:

@@ -69,7 +69,6 @@ EMCY_HEARTBEAT_LOST = 0x8130  # CiA 301: life guard error or heartbeat error
 EMCY_OVERCURRENT = 0x2310  # CiA 402: continuous over-current
 
 
-
 class PowerState(enum.Enum):
     """CiA 402 power states; the value is the state's pattern in the statusword."""
 

@@ -137,7 +137,12 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
         self.kinematics = kinematics or KinematicsConfig()
         self.render_mode = render_mode
         self.reach_timeout_s = reach_timeout_s
-        self.can_config = CanConfig(channel=f"gym-{uuid.uuid4().hex}")
+        self.can_config = CanConfig(
+            channel=f"gym-{uuid.uuid4().hex}",
+            # Drives and master share this Python process: see services.demo.SIM_CAN_ARGS.
+            heartbeat_period_s=0.1,
+            sdo_timeout_s=1.0,
+        )
         size = (self.config.render.out_height, self.config.render.out_width, 3)
         self.observation_space = spaces.Box(0, 255, size, np.uint8)
         self.action_space = spaces.Discrete(len(ACTIONS))

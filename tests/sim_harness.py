@@ -47,6 +47,7 @@ class SimEdge:
             "decision_deadline_s": 0.15,
             # See services.demo.SIM_CAN_ARGS: drives and master share this loaded process.
             "can.heartbeat_period_s": 0.1,
+            "can.sdo_timeout_s": 1.0,
         }
         settings.update(overrides)
         self.config = load(None, EdgeConfig, settings)

@@ -67,10 +67,11 @@ class Engine:
         self._cond = threading.Condition()
         self._stopping = False
         self._thread: threading.Thread | None = None
-        model = backend.model
-        metrics.model_info.info({"name": model.name, "version": model.version, "digest": model.digest})
 
     def start(self) -> None:
+        """Start the worker; the backend is loaded by now, so the model it names is final."""
+        model = self.backend.model
+        self.metrics.model_info.info({"name": model.name, "version": model.version, "digest": model.digest})
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name="engine", daemon=True)
         self._thread.start()
@@ -171,14 +172,31 @@ class Engine:
         done = time.monotonic()
         self.metrics.inference_time.observe(done - preprocessed)
         self.metrics.batch_size.observe(len(live))
+        first = results[0].stats if results else None
+        if first is not None and first.forward_passes:
+            self.metrics.prefill_time.observe(first.prefill_s)
+            self.metrics.decode_time.observe(first.decode_s)
         for (item, _), result in zip(live, results, strict=True):
+            stats = result.stats
             timings = pb.ServerTimings(
                 server_id=self.server_id,
                 queue_s=start - item.received,
-                preprocess_s=preprocessed - start,
+                preprocess_s=preprocessed - start + stats.preprocess_s,
                 inference_s=done - preprocessed,
                 batch_size=len(live),
+                prefill_s=stats.prefill_s,
+                decode_s=stats.decode_s,
+                forward_passes=stats.forward_passes,
+                prompt_tokens=stats.prompt_tokens,
+                generated_tokens=stats.generated_tokens,
             )
+            # The first free token's logits come out of the prefill; without a model, out of the call.
+            first_token = preprocessed + stats.preprocess_s + stats.prefill_s if stats.forward_passes else done
+            self.metrics.time_to_first_token.observe(first_token - item.received)
+            if stats.forward_passes:
+                self.metrics.forward_passes.observe(stats.forward_passes)
+            self.metrics.prompt_tokens.inc(stats.prompt_tokens)
+            self.metrics.generation_tokens.inc(stats.generated_tokens)
             self._answer_result(item, result, timings)
 
     def _decision(self, item: _Pending) -> pb.Decision:
@@ -211,13 +229,14 @@ class Engine:
             decision.status = pb.DECISION_FORMAT_FAILURE
             decision.error = result.error or "model output did not parse under the decision schema"
             outcome = "format_failure"
+            self.metrics.format_failures.inc()
         timings.total_s = time.monotonic() - item.received
         decision.timings.CopyFrom(timings)
         self._send(item, decision, outcome)
 
     def _send(self, item: _Pending, decision: pb.Decision, outcome: str) -> None:
         self.metrics.requests.labels(outcome=outcome).inc()
-        self.metrics.request_duration.observe(time.monotonic() - item.received)
+        self.metrics.e2e_latency.observe(time.monotonic() - item.received)
         if decision.timings.queue_s:
             self.metrics.queue_time.observe(decision.timings.queue_s)
         try:

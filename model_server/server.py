@@ -1,7 +1,10 @@
-"""The model server process: backend → engine → Zenoh front end, plus ``/metrics``.
+"""The model server process: backend → engine → Zenoh front end, plus HTTP (OpenAI API, ``/metrics``).
 
-``ModelServer`` is the composition used by ``bilivla serve`` and by the tests; ``run`` blocks until
-the stop event is set (SIGINT / SIGTERM in the CLI) and then closes everything in order.
+``ModelServer`` is the composition used by ``bilivla serve`` and by the tests. ``start`` brings up
+HTTP first, so ``/health`` answers and ``/ready`` says 503 "loading" while the backend loads its
+weights and warms up (one synthetic frame per stage); only then does the engine take requests and the
+Zenoh front end declare itself, and ``/ready`` turns 200. ``run`` blocks until the stop event is set
+(SIGINT / SIGTERM in the CLI) and then closes everything in order.
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ class ModelServer:
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = ServerMetrics(self.registry)
         self.backend = backend if backend is not None else create_backend(config.backend, **config.backend_options())
-        self.backend.load()
+        self.warm_up_s = 0.0
         self.engine = Engine(
             self.backend,
             config.server_id,
@@ -47,14 +50,26 @@ class ModelServer:
         self._http: HttpServer | None = None
 
     def start(self) -> None:
-        self.engine.start()
-        self._session = open_session(self.config.zenoh)
-        self._frontend = ZenohFrontend(self._session, self.engine, self.config.pool, self.config.server_id)
+        """HTTP up, load and warm the backend, then serve. Raises ``BackendError`` (nothing left running)."""
+        app = None
         if self.config.http_port:
-            self._http = HttpServer(
-                create_app(self.engine, self.registry), self.config.http_host, self.config.http_port
-            )
+            app = create_app(self.engine, self.registry, ready=False)
+            self._http = HttpServer(app, self.config.http_host, self.config.http_port)
             self._http.start()
+        try:
+            self.backend.load()
+            started = time.perf_counter()
+            self.backend.warm_up()
+            self.warm_up_s = time.perf_counter() - started
+            log.info("backend %s loaded and warmed up in %.2f s", self.backend.name, self.warm_up_s)
+            self.engine.start()
+            self._session = open_session(self.config.zenoh)
+            self._frontend = ZenohFrontend(self._session, self.engine, self.config.pool, self.config.server_id)
+        except BaseException:
+            self.close()
+            raise
+        if app is not None:
+            app.state.ready = True
         model = self.backend.model
         log.info(
             "server %s serving pool %r with %s %s (%s)",

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -196,7 +197,7 @@ def test_server_exports_metrics_over_http(zsession, router_port: int) -> None:  
         assert client.request(observation).decision is not None
         text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text
         assert 'bilivla_server_requests_total{outcome="ok"} 1.0' in text
-        assert "bilivla_server_request_duration_seconds_bucket" in text
+        assert "bilivla_server_e2e_request_latency_seconds_bucket" in text
         assert 'bilivla_server_model_info{digest="' in text and 'name="reference-detector"' in text
         client.close()
     finally:
@@ -242,3 +243,131 @@ def test_a_full_queue_refuses_at_once_and_stop_cancels_the_queue() -> None:
     assert {got[c].error for c in ("c1", "c2")} == {"server shutting down"}
     assert got["c0"].status == pb.DECISION_OK, "the batch in flight finishes"
     assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "cancelled"}) == 2
+
+
+class GatedBackend(ScriptedBackend):
+    """Loads only when ``gate`` is set; counts warm-up requests; can fail every inference."""
+
+    def __init__(self, broken: bool = False) -> None:
+        super().__init__()
+        self.gate = threading.Event()
+        self.broken = broken
+        self.seen: list[tuple[tuple[int, ...], str]] = []
+
+    def load(self) -> None:
+        assert self.gate.wait(10)
+
+    def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+        if self.broken:
+            raise RuntimeError("CUDA error: device-side assert triggered")
+        self.seen += [(r.image.shape, r.stage.value) for r in requests]
+        return [BackendResult(ok=True, target=Target.PAPILLA, box=Box(0, 0, 1, 1), action=Action.STOP)] * len(requests)
+
+
+def _server(backend: Backend, router_port: int, port: int):  # type: ignore[no-untyped-def]
+    from model_server.server import ModelServer
+    from services.config import ServerConfig
+    from services.zenoh_session import client_config
+
+    return ModelServer(ServerConfig(server_id="gpu-r", http_port=port, zenoh=client_config(router_port)), backend)
+
+
+def test_ready_only_after_the_model_is_loaded_and_warmed_up(router_port: int) -> None:
+    import httpx
+
+    from services.processes import free_port
+
+    port = free_port()
+    backend = GatedBackend()
+    server = _server(backend, router_port, port)
+    starting = threading.Thread(target=server.start)
+    starting.start()
+    try:
+        end = time.monotonic() + 10
+        while time.monotonic() < end:
+            try:
+                health = httpx.get(f"http://127.0.0.1:{port}/health", timeout=1)
+                break
+            except httpx.TransportError:
+                time.sleep(0.02)
+        assert health.status_code == 200  # alive while loading
+        loading = httpx.get(f"http://127.0.0.1:{port}/ready", timeout=1)
+        assert loading.status_code == 503 and loading.json()["status"] == "loading"
+        assert backend.seen == []
+        backend.gate.set()
+        starting.join(10)
+        ready = httpx.get(f"http://127.0.0.1:{port}/ready", timeout=1)
+        assert ready.status_code == 200 and ready.json()["status"] == "ready"
+        # Warm-up: one synthetic 640×480 frame per stage, before any request is served.
+        assert backend.seen == [((480, 640, 3), "entry"), ((480, 640, 3), "lumen"), ((480, 640, 3), "calculus")]
+        assert server.warm_up_s > 0
+        assert server.registry.get_sample_value("bilivla_server_requests_total", {"outcome": "ok"}) is None
+    finally:
+        backend.gate.set()
+        starting.join(10)
+        server.close()
+
+
+def test_a_failed_warm_up_stops_the_start_and_frees_the_port(router_port: int) -> None:
+    import socket
+
+    from model_server.backends.base import BackendError
+    from services.processes import free_port
+
+    port = free_port()
+    backend = GatedBackend(broken=True)
+    backend.gate.set()
+    server = _server(backend, router_port, port)
+    with pytest.raises(BackendError, match="warm-up on a entry frame failed: CUDA error"):
+        server.start()
+    with pytest.raises(OSError), socket.create_connection(("127.0.0.1", port), timeout=1):
+        pass
+
+
+def test_decisions_carry_the_backends_costs_and_metrics_count_them() -> None:
+    from model_server.backends.base import InferenceStats
+
+    class CostedBackend(ScriptedBackend):
+        def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+            stats = InferenceStats(
+                preprocess_s=0.004, prefill_s=0.02, decode_s=0.01, forward_passes=12, prompt_tokens=400
+            )
+            results = super().infer_batch(requests)  # sleeps as long as the costs it reports
+            return [replace(r, stats=replace(stats, generated_tokens=36)) for r in results]
+
+    registry = CollectorRegistry()
+    engine = _engine(CostedBackend(delay_s=0.035), registry)
+    got: list[pb.Decision] = []
+    engine.submit(_observation(1), got.append)
+    end = time.monotonic() + 5
+    while not got and time.monotonic() < end:
+        time.sleep(0.005)
+    engine.stop()
+    timings = got[0].timings
+    assert (timings.forward_passes, timings.prompt_tokens, timings.generated_tokens) == (12, 400, 36)
+    assert timings.prefill_s == pytest.approx(0.02) and timings.decode_s == pytest.approx(0.01)
+    assert timings.preprocess_s >= 0.004  # JPEG decode + the backend's processor
+    assert timings.total_s >= timings.queue_s + timings.inference_s
+    sample = registry.get_sample_value
+    assert sample("bilivla_server_prompt_tokens_total") == 400
+    assert sample("bilivla_server_generation_tokens_total") == 36
+    assert sample("bilivla_server_forward_passes_per_decision_sum") == 12
+    assert sample("bilivla_server_time_to_first_token_seconds_count") == 1
+    # The first token comes out of the prefill: before the end of the request, after its prefill.
+    ttft = sample("bilivla_server_time_to_first_token_seconds_sum")
+    assert ttft is not None and 0.024 <= ttft < timings.total_s
+    assert sample("bilivla_server_request_prefill_time_seconds_sum") == pytest.approx(0.02)
+    assert sample("bilivla_server_format_failures_total") == 0
+
+
+def test_format_failures_are_counted() -> None:
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(fail_every=1), registry)
+    got: list[pb.Decision] = []
+    engine.submit(_observation(1), got.append)
+    end = time.monotonic() + 5
+    while not got and time.monotonic() < end:
+        time.sleep(0.005)
+    engine.stop()
+    assert got[0].status == pb.DECISION_FORMAT_FAILURE
+    assert registry.get_sample_value("bilivla_server_format_failures_total") == 1

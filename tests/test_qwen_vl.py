@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +81,9 @@ def test_adapters_load_switch_and_hotswap(checkpoint: tuple[Path, Path, Path]) -
     request = requests_for(frames(1, seed=3))
     digest_a = backend.model.digest
     out_a = backend.infer_batch(request)[0]
-    backend.load_adapter(str(adapter_b), "b")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a second adapter loads without peft's "missing adapter keys"
+        backend.load_adapter(str(adapter_b), "b")
     assert backend.active_adapter == "b" and backend.model.digest != digest_a
     out_b = backend.infer_batch(request)[0]
     assert out_a.ok and out_b.ok
@@ -90,6 +94,25 @@ def test_adapters_load_switch_and_hotswap(checkpoint: tuple[Path, Path, Path]) -
     assert backend.infer_batch(request)[0].raw_output == out_b.raw_output
     with pytest.raises(BackendError, match="unknown adapter"):
         backend.set_adapter("nope")
+
+
+def test_an_adapter_missing_weights_is_refused(checkpoint: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    from safetensors.torch import load_file, save_file
+
+    model_dir, adapter_a, adapter_b = checkpoint
+    broken = tmp_path / "broken"
+    shutil.copytree(adapter_b, broken)
+    weights = load_file(broken / "adapter_model.safetensors")
+    save_file({k: v for k, v in weights.items() if "layers.1." not in k}, broken / "adapter_model.safetensors")
+    backend = QwenVLBackend(str(model_dir), adapter_dir=str(adapter_a), device="cpu")
+    backend.load()
+    before = backend.infer_batch(requests_for(frames(1, seed=4)))[0].raw_output
+    with pytest.raises(BackendError, match="missing adapter keys"):
+        backend.load_adapter(str(broken), "broken")
+    assert backend.active_adapter == "default"
+    assert backend.infer_batch(requests_for(frames(1, seed=4)))[0].raw_output == before
+    backend.load_adapter(str(adapter_b), "b")  # the failed load left nothing in the way
+    assert backend.active_adapter == "b"
 
 
 def test_missing_directory_is_a_clear_error(tmp_path: Path) -> None:

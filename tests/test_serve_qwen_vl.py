@@ -71,7 +71,13 @@ def test_tiny_checkpoint_served_over_zenoh_and_http(tmp_path: Path, zsession, ro
             assert result.decision is not None, (result.failure, result.detail)
             assert result.decision.message.model.name == "tiny"
             assert isinstance(parse_decision(result.decision.message.raw_output), ParsedDecision)
+            timings = result.decision.message.timings
+            # 300 image tokens; the grammar makes every free part one pass and appends the scaffold.
+            assert timings.prompt_tokens > 300 and timings.generated_tokens > timings.forward_passes > 1
+            assert timings.prefill_s > 0 and timings.decode_s > 0
+            assert timings.inference_s >= timings.prefill_s + timings.decode_s
         client.close()
+        assert httpx.get(f"http://127.0.0.1:{http_port}/ready", timeout=5).json()["status"] == "ready"
         body = {
             "model": "tiny",
             "stage": "entry",
@@ -90,4 +96,15 @@ def test_tiny_checkpoint_served_over_zenoh_and_http(tmp_path: Path, zsession, ro
         }
         response = httpx.post(f"http://127.0.0.1:{http_port}/v1/chat/completions", json=body, timeout=30)
         assert response.status_code == 200, response.text
-        assert isinstance(parse_decision(response.json()["choices"][0]["message"]["content"]), ParsedDecision)
+        completion = response.json()
+        assert isinstance(parse_decision(completion["choices"][0]["message"]["content"]), ParsedDecision)
+        assert completion["usage"]["prompt_tokens"] > 300 and completion["usage"]["completion_tokens"] > 0
+        assert completion["bilivla"]["timings"]["forward_passes"] > 1
+        metrics = httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=5).text
+        for name in (
+            "bilivla_server_time_to_first_token_seconds_count 4.0",
+            "bilivla_server_request_queue_time_seconds_count 4.0",
+            "bilivla_server_forward_passes_per_decision_count 4.0",
+            "bilivla_server_format_failures_total 0.0",
+        ):
+            assert name in metrics, name

@@ -38,6 +38,20 @@ class BackendRequest:
 
 
 @dataclass(frozen=True, slots=True)
+class InferenceStats:
+    """What one request cost inside the backend. Times and forward passes are its batch's (shared by
+    the batch's requests); token counts are the request's own. A backend without a model leaves the
+    defaults: its whole time is the engine's ``inference_s``."""
+
+    preprocess_s: float = 0.0  # image processor and tokenizer
+    prefill_s: float = 0.0  # the prompt's forward pass: vision encoder and prefill; ends at the first token
+    decode_s: float = 0.0  # every forward pass after the prefill
+    forward_passes: int = 0
+    prompt_tokens: int = 0
+    generated_tokens: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class BackendResult:
     ok: bool
     target: Target | None = None
@@ -45,6 +59,7 @@ class BackendResult:
     action: Action | None = None
     raw_output: str = ""
     error: str = ""
+    stats: InferenceStats = InferenceStats()
 
 
 class Backend(ABC):
@@ -63,6 +78,21 @@ class Backend(ABC):
     @abstractmethod
     def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
         """One result per request, in order."""
+
+    def warm_up(self) -> None:
+        """Serve one synthetic 640×480 frame per stage, so the first operator's frame does not pay for
+        lazy initialisation (kernels, caches). Raises ``BackendError`` if the backend cannot answer."""
+        frame = np.zeros((480, 640, 3), dtype=np.uint8)
+        frame[120:360, 160:480] = 96  # not a blank image: some processors special-case constant input
+        for stage in Stage:
+            try:
+                results = self.infer_batch([BackendRequest(frame, stage, stage.instruction)])
+            except BackendError:
+                raise
+            except Exception as exc:
+                raise BackendError(f"warm-up on a {stage.value} frame failed: {exc}") from exc
+            if len(results) != 1:
+                raise BackendError(f"warm-up on a {stage.value} frame returned {len(results)} results, not 1")
 
 
 BACKENDS: dict[str, str] = {

@@ -27,7 +27,14 @@ import numpy as np
 import torch
 from PIL import Image
 
-from model_server.backends.base import Backend, BackendError, BackendRequest, BackendResult, ModelInfo
+from model_server.backends.base import (
+    Backend,
+    BackendError,
+    BackendRequest,
+    BackendResult,
+    InferenceStats,
+    ModelInfo,
+)
 from model_server.decision_schema import DecisionGrammar, FormatFailure, GrammarState, parse_decision
 from model_server.prompt import PROMPT_VERSION, build_prompt
 
@@ -39,8 +46,10 @@ class DecodeStats:
     """What the last ``infer_batch`` cost: forward passes for the batch and tokens per request."""
 
     forward_passes: int = 0
+    prompt_tokens: list[int] = field(default_factory=list)
     generated_tokens: list[int] = field(default_factory=list)
     image_tokens: list[int] = field(default_factory=list)
+    preprocess_s: float = 0.0
     prefill_s: float = 0.0
     decode_s: float = 0.0
 
@@ -82,6 +91,10 @@ class QwenVLBackend(Backend):
     ) -> None:
         self.model_dir = Path(model_dir)
         self.adapter_dirs: dict[str, Path] = {}
+        # peft's own adapter names are fixed-width slots: its key checks match adapter names as
+        # substrings ("b" would match every "base_model…" key), so a user's name never reaches peft.
+        self._slots: dict[str, str] = {}
+        self._slot_count = 0
         self._initial_adapter = Path(adapter_dir) if adapter_dir else None
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
         default_dtype = "bfloat16" if self.device.type == "cuda" else "float32"
@@ -147,21 +160,30 @@ class QwenVLBackend(Backend):
 
         path = Path(adapter_dir)
         _check_checkpoint(path, "adapter")
+        if name in self.adapter_dirs:
+            raise BackendError(f"an adapter named {name!r} is already loaded (from {str(self.adapter_dirs[name])!r})")
+        slot, self._slot_count = f"slot{self._slot_count:04d}", self._slot_count + 1
+        # "error": an adapter whose weights do not cover its own config is refused, not half-loaded.
+        options: dict[str, Any] = {"adapter_name": slot, "is_trainable": False, "strict_adapter_check": "error"}
         try:
-            if self.adapter_dirs:
-                self._model.load_adapter(str(path), adapter_name=name, is_trainable=False)
+            if self._slots:
+                self._model.load_adapter(str(path), **options)
             else:
-                self._model = PeftModel.from_pretrained(self._model, str(path), adapter_name=name, is_trainable=False)
-        except (OSError, ValueError, KeyError) as exc:
+                self._model = PeftModel.from_pretrained(self._model, str(path), **options)
+        except (OSError, ValueError, KeyError, RuntimeError) as exc:
+            if self._slots and slot in getattr(self._model, "peft_config", {}):
+                self._model.delete_adapter(slot)  # injected before the check failed: leave no trace
+                self._model.set_adapter(self._slots[self.active_adapter or next(iter(self._slots))])
             raise BackendError(f"cannot load the adapter in {adapter_dir!r}: {exc}") from exc
         self._model.eval()
+        self._slots[name] = slot
         self.adapter_dirs[name] = path
         self.set_adapter(name)
 
     def set_adapter(self, name: str) -> None:
         if name not in self.adapter_dirs:
             raise BackendError(f"unknown adapter {name!r} (loaded: {', '.join(self.adapter_dirs) or 'none'})")
-        self._model.set_adapter(name)
+        self._model.set_adapter(self._slots[name])
         self.active_adapter = name
         self._info = None
 
@@ -174,7 +196,9 @@ class QwenVLBackend(Backend):
             return
         _check_checkpoint(Path(adapter_dir), "adapter")
         try:
-            hotswap_adapter(self._model, adapter_dir, adapter_name=self.active_adapter, torch_device=str(self.device))
+            hotswap_adapter(
+                self._model, adapter_dir, adapter_name=self._slots[self.active_adapter], torch_device=str(self.device)
+            )
         except (ValueError, RuntimeError):  # shapes or targets differ: a separate adapter
             self.load_adapter(adapter_dir, f"adapter-{len(self.adapter_dirs)}")
             return
@@ -240,6 +264,7 @@ class QwenVLBackend(Backend):
         stats = DecodeStats()
         started = time.perf_counter()
         encoded = [self.encode(r) for r in requests]
+        stats.prompt_tokens = [len(ids) for ids, _ in encoded]
         pad_id = int(self.tokenizer.pad_token_id)
         width = max(len(ids) for ids, _ in encoded)
         input_ids = torch.full((len(requests), width), pad_id, dtype=torch.long)
@@ -256,6 +281,8 @@ class QwenVLBackend(Backend):
         positions, deltas = core.model.get_rope_index(
             input_ids, mm_token_type_ids=mm_types, image_grid_thw=grid, attention_mask=attention
         )
+        prefill_started = time.perf_counter()
+        stats.preprocess_s = prefill_started - started
         out = self._forward(
             input_ids=input_ids,
             attention_mask=attention,
@@ -265,8 +292,9 @@ class QwenVLBackend(Backend):
             mm_token_type_ids=mm_types,
         )
         stats.forward_passes = 1
-        stats.prefill_s = time.perf_counter() - started
         cache, logits = out.past_key_values, out.logits[:, -1, :]
+        decode_started = time.perf_counter()  # the logits are read: the first free token can be chosen
+        stats.prefill_s = decode_started - prefill_started
         start = self.grammar.advance(self.grammar.start, self.grammar.forced_text(self.grammar.start))
         rows = [_Row(state=start, tokens=[], real_length=len(ids)) for ids, _ in encoded]
         while True:
@@ -293,10 +321,21 @@ class QwenVLBackend(Backend):
             cache = out.past_key_values
             last = torch.tensor([max(len(c), 1) - 1 for c in chunks], device=self.device)
             logits = out.logits[torch.arange(len(rows), device=self.device), last]
-        stats.decode_s = time.perf_counter() - started - stats.prefill_s
+        stats.decode_s = time.perf_counter() - decode_started
         stats.generated_tokens = [len(row.tokens) for row in rows]
         self.last_stats = stats
-        return [self._result(row) for row in rows]
+        return [self._result(row, self._row_stats(stats, i)) for i, row in enumerate(rows)]
+
+    @staticmethod
+    def _row_stats(stats: DecodeStats, index: int) -> InferenceStats:
+        return InferenceStats(
+            preprocess_s=stats.preprocess_s,
+            prefill_s=stats.prefill_s,
+            decode_s=stats.decode_s,
+            forward_passes=stats.forward_passes,
+            prompt_tokens=stats.prompt_tokens[index],
+            generated_tokens=stats.generated_tokens[index],
+        )
 
     def _step(self, row: _Row, logits: torch.Tensor) -> list[int]:
         """Choose this row's next free token from ``logits`` and return it with the forced run after it."""
@@ -322,11 +361,13 @@ class QwenVLBackend(Backend):
             row.done = True
         return chunk
 
-    def _result(self, row: _Row) -> BackendResult:
+    def _result(self, row: _Row, stats: InferenceStats) -> BackendResult:
         raw = self.grammar.forced_text(self.grammar.start) + str(self.tokenizer.decode(row.tokens))
         if row.error:
-            return BackendResult(ok=False, raw_output=raw, error=row.error)
+            return BackendResult(ok=False, raw_output=raw, error=row.error, stats=stats)
         parsed = parse_decision(raw)
         if isinstance(parsed, FormatFailure):
-            return BackendResult(ok=False, raw_output=raw, error=parsed.reason)
-        return BackendResult(ok=True, target=parsed.target, box=parsed.box, action=parsed.action, raw_output=raw)
+            return BackendResult(ok=False, raw_output=raw, error=parsed.reason, stats=stats)
+        return BackendResult(
+            ok=True, target=parsed.target, box=parsed.box, action=parsed.action, raw_output=raw, stats=stats
+        )

@@ -165,20 +165,30 @@ class ModelRef(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., digest: _Optional[str] = ...) -> None: ...
 
 class ServerTimings(_message.Message):
-    __slots__ = ("server_id", "queue_s", "preprocess_s", "inference_s", "total_s", "batch_size")
+    __slots__ = ("server_id", "queue_s", "preprocess_s", "inference_s", "total_s", "batch_size", "prefill_s", "decode_s", "forward_passes", "prompt_tokens", "generated_tokens")
     SERVER_ID_FIELD_NUMBER: _ClassVar[int]
     QUEUE_S_FIELD_NUMBER: _ClassVar[int]
     PREPROCESS_S_FIELD_NUMBER: _ClassVar[int]
     INFERENCE_S_FIELD_NUMBER: _ClassVar[int]
     TOTAL_S_FIELD_NUMBER: _ClassVar[int]
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    PREFILL_S_FIELD_NUMBER: _ClassVar[int]
+    DECODE_S_FIELD_NUMBER: _ClassVar[int]
+    FORWARD_PASSES_FIELD_NUMBER: _ClassVar[int]
+    PROMPT_TOKENS_FIELD_NUMBER: _ClassVar[int]
+    GENERATED_TOKENS_FIELD_NUMBER: _ClassVar[int]
     server_id: str
     queue_s: float
     preprocess_s: float
     inference_s: float
     total_s: float
     batch_size: int
-    def __init__(self, server_id: _Optional[str] = ..., queue_s: _Optional[float] = ..., preprocess_s: _Optional[float] = ..., inference_s: _Optional[float] = ..., total_s: _Optional[float] = ..., batch_size: _Optional[int] = ...) -> None: ...
+    prefill_s: float
+    decode_s: float
+    forward_passes: int
+    prompt_tokens: int
+    generated_tokens: int
+    def __init__(self, server_id: _Optional[str] = ..., queue_s: _Optional[float] = ..., preprocess_s: _Optional[float] = ..., inference_s: _Optional[float] = ..., total_s: _Optional[float] = ..., batch_size: _Optional[int] = ..., prefill_s: _Optional[float] = ..., decode_s: _Optional[float] = ..., forward_passes: _Optional[int] = ..., prompt_tokens: _Optional[int] = ..., generated_tokens: _Optional[int] = ...) -> None: ...
 
 class Observation(_message.Message):
     __slots__ = ("cart_id", "epoch", "seq", "capture_mono_ns", "stage", "instruction", "jpeg", "width", "height", "joints", "deadline_s")

@@ -30,6 +30,7 @@ lint: setup
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
 bench: setup
 	$(PY) bench/loop_latency.py --out artifacts/bench/loop_latency.json
+	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import math
-import statistics
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -251,21 +250,13 @@ def test_oracle_runs_the_whole_episode_from_the_entry_start() -> None:
     assert sum(done) >= 9
 
 
-def test_observe_time_per_frame() -> None:
-    """≤ 15 ms per frame is the target on a 2-core CPU; the bound here leaves room for a loaded machine."""
-    ph = phantom(4)
-    times = {}
-    for stage in Stage:
-        joints = start(4, stage)
-        ph.observe(joints)
-        samples = []
-        for _ in range(10):
-            t0 = time.perf_counter()
-            ph.observe(joints)
-            samples.append(time.perf_counter() - t0)
-        times[stage.value] = statistics.median(samples) * 1000
-    print("observe median ms:", {k: round(v, 1) for k, v in times.items()})
-    assert max(times.values()) < 30.0
+def test_observe_benchmark_reports_every_stage() -> None:
+    """The render-time target lives in ``bench/sim_observe.py`` (``make bench``), not in a timed test."""
+    from bench.sim_observe import measure
+
+    result = measure(frames=3)
+    assert set(result["stages"]) == {s.value for s in Stage}
+    assert all(0 < row["median_ms"] <= row["p90_ms"] for row in result["stages"].values())
 
 
 def test_sim_camera_renders_only_when_the_drives_move() -> None:

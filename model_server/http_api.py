@@ -9,10 +9,29 @@ Routes:
   content is the decision in the model's output schema; ``bilivla`` in the body repeats it as
   structured fields with the model version and the server's timings. A format failure is a 200 whose
   ``bilivla.status`` is ``format_failure`` and whose content is the raw model text.
-* ``GET /v1/models``, ``GET /health`` (liveness), ``GET /ready`` (model loaded), ``GET /metrics``.
+* ``GET /v1/models``, ``GET /health`` (liveness), ``GET /ready`` (200 once the model is loaded and warmed
+  up, 503 "loading" before), ``GET /metrics``.
 
-Bad input is a 4xx that says what is wrong; an expired deadline is 504, an overloaded or stopping
+Every error is OpenAI's shape, ``{"error": {"message": …, "type": …}}``, declared in the OpenAPI schema
+for each status: bad input is a 4xx that says what is wrong (400 bad image or message, 413 too large,
+415 not JSON, 422 fails the request schema); an expired deadline is 504, an overloaded or stopping
 engine 503. Remote images (``http://…`` URLs) are refused: the server never fetches anything.
+
+Limits, checked before anything reaches the engine, so no request can occupy its worker for long:
+
+* the request body is at most ``MAX_BODY_BYTES`` (8 MiB), else 413 before it is buffered;
+* the decoded image is at most ``MAX_IMAGE_BYTES`` (4 MiB), else 413;
+* the image must be a JPEG (PNG and other formats are 400) whose header declares at most
+  ``MAX_IMAGE_PIXELS`` (4096×4096) and at least 1×1 pixels, read from the frame header without
+  decoding: a decompression bomb (a few hundred bytes declaring 20000×20000) is 413, not 1.2 GB of
+  pixels in the engine's worker;
+* the JPEG must be whole (ends with its end-of-image marker): a frame cut off in transit is 400, not
+  a decision on the half-grey image the decoder would make of it;
+* ``timeout_s`` is at least ``MIN_TIMEOUT_S`` (0.1 s: no inference plus round trip fits in less) and at
+  most 60 s, else 422.
+
+A JPEG that passes these checks but that the backend cannot use (1×1, say) is a 200 format failure, as
+the backend reports it.
 """
 
 from __future__ import annotations
@@ -22,21 +41,31 @@ import base64
 import binascii
 import time
 import uuid
-from typing import Any, Literal
+from collections.abc import Sequence
+from typing import Annotated, Any, Literal
 
+import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from model_server.decision_schema import format_decision
 from model_server.engine import Engine
 from protos import pb
-from services.domain import Stage
+from services.codec import encode_jpeg
+from services.domain import Action, Stage, Target
 from services.wire import PB_TO_ACTION, PB_TO_TARGET, STAGE_TO_PB, box_from_pb
 
+MAX_BODY_BYTES = 8 * 1024 * 1024
 MAX_IMAGE_BYTES = 4 * 1024 * 1024
+MAX_IMAGE_PIXELS = 4096 * 4096
+MIN_TIMEOUT_S = 0.1
+# A validation error lists at most this many problems (a 10 000-item body would list 10 000).
+_MAX_PROBLEMS = 5
 
 
 class ImageURL(BaseModel):
@@ -51,23 +80,257 @@ class ContentPart(BaseModel):
 
 class ChatMessage(BaseModel):
     role: Literal["system", "user", "assistant"]
-    content: str | list[ContentPart] = Field(max_length=16)
+    # The bounds differ by form: a plain string is text, a list holds at most 16 parts.
+    content: Annotated[str, Field(max_length=4096)] | Annotated[list[ContentPart], Field(max_length=16)]
+
+
+# The request the schema shows (and its fuzzers start from): a 32×32 grey frame at the entry stage.
+_EXAMPLE_REQUEST: dict[str, Any] = {
+    "model": "reference-detector",
+    "messages": [
+        {
+            "role": "user",
+            "content": [
+                {"type": "text", "text": Stage.ENTRY_NAVIGATION.instruction},
+                {
+                    "type": "image_url",
+                    "image_url": {
+                        "url": "data:image/jpeg;base64,"
+                        + base64.b64encode(encode_jpeg(np.full((32, 32, 3), 128, np.uint8))).decode()
+                    },
+                },
+            ],
+        }
+    ],
+    "stage": "entry",
+    "timeout_s": 5.0,
+}
 
 
 class ChatCompletionRequest(BaseModel):
-    model_config = ConfigDict(extra="allow")  # OpenAI clients send fields we do not use
+    # extra: OpenAI clients send fields we do not use
+    model_config = ConfigDict(extra="allow", json_schema_extra={"examples": [_EXAMPLE_REQUEST]})
 
     model: str = Field(default="", max_length=256)
     messages: list[ChatMessage] = Field(min_length=1, max_length=32)
     stage: Literal["entry", "lumen", "calculus"]
-    # Seconds the caller will wait; past it the request is answered 504 without model time.
-    timeout_s: float = Field(default=5.0, gt=0, le=60)
+    # Seconds the caller will wait; past it the request is answered 504 without model time. Below
+    # MIN_TIMEOUT_S no inference plus HTTP round trip fits: a 422 that says so, not a certain 504.
+    timeout_s: float = Field(default=5.0, ge=MIN_TIMEOUT_S, le=60, allow_inf_nan=False)
+
+
+class ErrorInfo(BaseModel):
+    message: str = Field(min_length=1, description="What is wrong, for the operator to read")
+    type: Literal["invalid_request_error", "server_error"]
+
+
+class ErrorResponse(BaseModel):
+    """Every 4xx and 5xx answer, in OpenAI's error shape."""
+
+    error: ErrorInfo
+
+
+class AssistantMessage(BaseModel):
+    role: Literal["assistant"]
+    content: str = Field(description="The decision in the model's output schema, or the raw model text")
+
+
+class Choice(BaseModel):
+    index: int
+    message: AssistantMessage
+    finish_reason: Literal["stop"]
+
+
+class Usage(BaseModel):
+    prompt_tokens: int
+    completion_tokens: int
+    total_tokens: int
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+    digest: str
+
+
+class ServerTimings(BaseModel):
+    queue_s: float
+    preprocess_s: float
+    inference_s: float
+    prefill_s: float
+    decode_s: float
+    total_s: float
+    batch_size: int
+    forward_passes: int
+
+
+class DecisionFields(BaseModel):
+    """The decision as structured fields (``ok``), or why the model's output did not parse."""
+
+    status: Literal["ok", "format_failure"]
+    model: ModelRef
+    timings: ServerTimings
+    target: Target | None = None
+    bbox: list[float] | None = Field(default=None, min_length=4, max_length=4, description="x, y, w, h in 0–1")
+    action: Action | None = None
+    error: str | None = None
+
+
+class ChatCompletion(BaseModel):
+    id: str
+    object: Literal["chat.completion"]
+    created: int
+    model: str
+    choices: list[Choice] = Field(min_length=1, max_length=1)
+    usage: Usage
+    bilivla: DecisionFields
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    status: Literal["ready", "loading"]
+    model: str
+    version: str
+
+
+class ModelCard(BaseModel):
+    id: str
+    object: Literal["model"]
+    created: int
+    owned_by: str
+    version: str
+    digest: str
+
+
+class ModelList(BaseModel):
+    object: Literal["list"]
+    data: list[ModelCard]
+
+
+def _documented_error(description: str) -> dict[str, Any]:
+    return {"model": ErrorResponse, "description": description}
+
+
+def _error_body(message: str, status: int) -> dict[str, Any]:
+    return {"error": {"message": message, "type": "invalid_request_error" if status < 500 else "server_error"}}
+
+
+CHAT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"model": ChatCompletion, "description": "A decision, or a format failure (``bilivla.status``)"},
+    400: _documented_error("The image or the messages are unusable: not a whole JPEG, no user message, …"),
+    413: _documented_error("The body, the image or its declared pixel count is over the server's limit"),
+    415: _documented_error("The body is not JSON"),
+    422: _documented_error("The body does not match the request schema"),
+    503: _documented_error("The engine is overloaded or stopping"),
+    504: _documented_error("No decision within the request's ``timeout_s``"),
+}
+
+
+class _BodyTooLarge(Exception):
+    """Raised from ``receive`` when a streamed body passes ``MAX_BODY_BYTES``."""
+
+
+def _too_large_message(limit: int) -> str:
+    return f"the request body is larger than {limit} bytes: send one JPEG frame of at most {MAX_IMAGE_BYTES} bytes"
+
+
+class _BodyLimit:
+    """ASGI middleware: a body over ``max_bytes`` is refused (413) before it is buffered.
+
+    A declared ``Content-Length`` is answered at once; a chunked body is counted as it arrives and
+    stops the read at the limit (``_BodyTooLarge``, turned into the 413 by the error handler)."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length", b"")
+        if declared.isdigit() and int(declared) > self.max_bytes:
+            response = JSONResponse(_error_body(_too_large_message(self.max_bytes), 413), status_code=413)
+            await response(scope, receive, send)
+            return
+        received = 0
+
+        async def counted() -> Message:
+            nonlocal received
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.max_bytes:
+                raise _BodyTooLarge(_too_large_message(self.max_bytes))
+            return message
+
+        await self.app(scope, counted, send)
+
+
+# Markers of the JPEG frame header (SOF0–SOF15 less DHT, JPG and DAC) and those without a length field.
+_SOF_MARKERS = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
+_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})
+
+
+def _jpeg_frame_size(jpeg: bytes) -> tuple[int, int]:
+    """(width, height) as the JPEG's frame header declares them, read without decoding.
+
+    Raises ``HTTPException`` 400 for anything that is not a JPEG or whose header is cut short."""
+    if jpeg.startswith(b"\x89PNG"):
+        raise HTTPException(400, "the image is a PNG: send the frame as a JPEG (data:image/jpeg;base64,…)")
+    if not jpeg.startswith(b"\xff\xd8"):
+        raise HTTPException(400, "the image is not a JPEG: it does not start with the JPEG start-of-image marker")
+    pos = 2
+    while pos + 4 <= len(jpeg):
+        if jpeg[pos] != 0xFF:
+            raise HTTPException(400, f"the JPEG header is corrupt: no segment marker at byte {pos}")
+        marker = jpeg[pos + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            pos += 1
+            continue
+        if marker in _STANDALONE_MARKERS:
+            pos += 2
+            continue
+        if marker in (0xD8, 0xD9, 0xDA):
+            raise HTTPException(400, "the JPEG is corrupt: its image data starts before its frame header")
+        length = int.from_bytes(jpeg[pos + 2 : pos + 4], "big")
+        if length < 2:
+            raise HTTPException(400, f"the JPEG header is corrupt: a segment of length {length} at byte {pos}")
+        if marker in _SOF_MARKERS and pos + 9 <= len(jpeg):
+            height = int.from_bytes(jpeg[pos + 5 : pos + 7], "big")
+            width = int.from_bytes(jpeg[pos + 7 : pos + 9], "big")
+            return width, height
+        pos += 2 + length
+    raise HTTPException(400, "the JPEG is truncated: it ends before its frame header")
+
+
+def _check_jpeg(jpeg: bytes) -> None:
+    """Refuse, before decoding, what would waste the engine's worker: not a JPEG, a bomb, a cut-off frame."""
+    width, height = _jpeg_frame_size(jpeg)
+    if width == 0 or height == 0:
+        raise HTTPException(400, f"the JPEG declares a {width}×{height} frame: it has no pixels")
+    if width * height > MAX_IMAGE_PIXELS:
+        raise HTTPException(
+            413,
+            f"the JPEG declares {width}×{height} pixels, more than the {MAX_IMAGE_PIXELS} (4096×4096) this server"
+            " decodes: send the endoscope frame at its native size",
+        )
+    # Padding after the end-of-image marker (zeros, 0xFF) is tolerated; a missing marker is not.
+    if not jpeg.rstrip(b"\x00\xff").endswith(b"\xff\xd9"):
+        raise HTTPException(400, "the JPEG is truncated: it has no end-of-image marker (was the frame cut off?)")
 
 
 def _decode_image(url: str) -> bytes:
     if url.startswith(("http://", "https://")):
         raise HTTPException(400, "remote image URLs are not fetched: send the frame as a base64 data URL")
-    data = url.split(",", 1)[1] if url.startswith("data:") else url
+    if url.startswith("data:"):
+        _, comma, data = url.partition(",")
+        if not comma:
+            raise HTTPException(400, "the data URL has no ',': send data:image/jpeg;base64,<the JPEG in base64>")
+    else:
+        data = url
     try:
         raw = base64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as exc:
@@ -76,6 +339,7 @@ def _decode_image(url: str) -> bytes:
         raise HTTPException(400, "the image is empty")
     if len(raw) > MAX_IMAGE_BYTES:
         raise HTTPException(413, f"the image is larger than {MAX_IMAGE_BYTES} bytes")
+    _check_jpeg(raw)
     return raw
 
 
@@ -103,11 +367,17 @@ def _completion(decision: pb.Decision, model_name: str) -> dict[str, Any]:
         "status": pb.DecisionStatus.Name(decision.status).removeprefix("DECISION_").lower(),
         "model": {"name": decision.model.name, "version": decision.model.version, "digest": decision.model.digest},
         "timings": {
-            "queue_s": decision.timings.queue_s,
-            "preprocess_s": decision.timings.preprocess_s,
-            "inference_s": decision.timings.inference_s,
-            "total_s": decision.timings.total_s,
-            "batch_size": decision.timings.batch_size,
+            name: getattr(decision.timings, name)
+            for name in (
+                "queue_s",
+                "preprocess_s",
+                "inference_s",
+                "prefill_s",
+                "decode_s",
+                "total_s",
+                "batch_size",
+                "forward_passes",
+            )
         },
     }
     if decision.status == pb.DECISION_OK:
@@ -123,53 +393,103 @@ def _completion(decision: pb.Decision, model_name: str) -> dict[str, Any]:
         "created": int(time.time()),
         "model": model_name,
         "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
-        "usage": {"prompt_tokens": 0, "completion_tokens": 0, "total_tokens": 0},
+        "usage": {
+            "prompt_tokens": decision.timings.prompt_tokens,
+            "completion_tokens": decision.timings.generated_tokens,
+            "total_tokens": decision.timings.prompt_tokens + decision.timings.generated_tokens,
+        },
         "bilivla": structured,
     }
+
+
+def _is_json(content_type: str) -> bool:
+    media = content_type.partition(";")[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+
+
+def _validation_message(errors: Sequence[Any]) -> str:
+    """pydantic's errors as one line an operator can act on (the first few of them)."""
+    problems = []
+    for error in errors[:_MAX_PROBLEMS]:
+        if error["type"] == "json_invalid":
+            reason = error.get("ctx", {}).get("error", error["msg"])
+            problems.append(f"the body is not valid JSON: {reason} at character {error['loc'][-1]}")
+        elif tuple(error["loc"]) == ("body",) and error["type"] == "missing":
+            problems.append("the request has no body: send the chat completion request as JSON")
+        else:
+            problems.append(f"{'.'.join(str(p) for p in error['loc'])}: {error['msg']}")
+    more = len(errors) - _MAX_PROBLEMS
+    return "; ".join(problems) + (f" (and {more} more problems)" if more > 0 else "")
+
+
+def _http_error(exc: StarletteHTTPException) -> tuple[int, str]:
+    """Status and message of an HTTP exception; FastAPI's "error parsing the body" is told by its cause."""
+    cause = exc.__cause__
+    if isinstance(cause, _BodyTooLarge):
+        return 413, str(cause)
+    if isinstance(cause, UnicodeDecodeError):
+        return 400, "the body is not UTF-8: send the request as UTF-8 JSON"
+    if isinstance(cause, RecursionError):
+        return 400, "the body's JSON nests too deeply to parse"
+    return exc.status_code, str(exc.detail) or "bad request"
 
 
 def create_app(engine: Engine, registry: CollectorRegistry, ready: bool = True) -> FastAPI:
     app = FastAPI(title="BiliVLA model server", version="1", description=__doc__)
     app.state.ready = ready
+    app.add_middleware(_BodyLimit, max_bytes=MAX_BODY_BYTES)
 
     @app.exception_handler(RequestValidationError)
-    async def invalid_request(_request: Request, exc: RequestValidationError) -> JSONResponse:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
-        return JSONResponse({"error": {"message": problems, "type": "invalid_request_error"}}, status_code=422)
+    async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        content_type = request.headers.get("content-type", "")
+        if any(tuple(e["loc"][:1]) == ("body",) for e in errors) and not _is_json(content_type):
+            message = (
+                f"send the body as JSON with content-type application/json (got {content_type or 'no content-type'})"
+            )
+            return JSONResponse(_error_body(message, 415), status_code=415)
+        return JSONResponse(_error_body(_validation_message(errors), 422), status_code=422)
 
-    @app.exception_handler(HTTPException)
-    async def http_error(_request: Request, exc: HTTPException) -> JSONResponse:
-        kind = "invalid_request_error" if exc.status_code < 500 else "server_error"
-        return JSONResponse({"error": {"message": exc.detail, "type": kind}}, status_code=exc.status_code)
+    # Starlette's class, so routing's 404 / 405 and FastAPI's body-parsing 400 get the same shape as ours.
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(_request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        status, message = _http_error(exc)
+        return JSONResponse(_error_body(message, status), status_code=status, headers=exc.headers)
+
+    @app.exception_handler(Exception)
+    async def internal_error(_request: Request, exc: Exception) -> JSONResponse:
+        # A bug, still in the documented shape; Starlette re-raises it afterwards, so the log has the traceback.
+        message = f"internal server error ({type(exc).__name__}): the server log has the traceback"
+        return JSONResponse(_error_body(message, 500), status_code=500)
 
     @app.get("/health")
-    async def health() -> dict[str, str]:
-        return {"status": "ok"}
+    async def health() -> Health:
+        return Health(status="ok")
 
-    @app.get("/ready")
+    @app.get("/ready", responses={200: {"model": Readiness}, 503: {"model": Readiness, "description": "Loading"}})
     async def is_ready() -> JSONResponse:
         model = engine.backend.model
         body = {"status": "ready" if app.state.ready else "loading", "model": model.name, "version": model.version}
         return JSONResponse(body, status_code=200 if app.state.ready else 503)
 
-    @app.get("/metrics")
+    @app.get("/metrics", response_class=PlainTextResponse)
     async def metrics() -> PlainTextResponse:
         return PlainTextResponse(generate_latest(registry).decode(), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/v1/models")
-    async def models() -> dict[str, Any]:
+    async def models() -> ModelList:
         model = engine.backend.model
-        entry = {
-            "id": model.name,
-            "object": "model",
-            "created": 0,
-            "owned_by": "bilivla",
-            "version": model.version,
-            "digest": model.digest,
-        }
-        return {"object": "list", "data": [entry]}
+        card = ModelCard(
+            id=model.name,
+            object="model",
+            created=0,
+            owned_by="bilivla",
+            version=model.version,
+            digest=model.digest,
+        )
+        return ModelList(object="list", data=[card])
 
-    @app.post("/v1/chat/completions")
+    @app.post("/v1/chat/completions", response_model=None, responses=CHAT_RESPONSES)
     async def chat_completions(body: ChatCompletionRequest) -> dict[str, Any]:
         try:
             observation = _observation(body)

@@ -106,7 +106,7 @@ class EdgeAgent:
         self.camera.start()
         # Nothing is offered to operators before the camera delivers: autonomy must never start blind.
         self.camera.wait_first_frame(self.config.camera.first_frame_timeout_s)
-        self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s)
+        self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s, cfg.accept_models)
         self._state_pub = self.session.declare_publisher(keys.state(cfg.cart_id))
         self._executed_pub = self.session.declare_publisher(keys.executed(cfg.cart_id))
         self._camera_pub = self.session.declare_publisher(

@@ -16,6 +16,7 @@ import math
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import zenoh
@@ -28,7 +29,13 @@ from services.wire import PB_TO_ACTION, PB_TO_TARGET, box_from_pb
 
 # Failures that a reply echoing the outstanding (epoch, seq) reports about that request itself.
 _FINAL_FOR_REQUEST = frozenset(
-    {FallbackReason.FORMAT_FAILURE, FallbackReason.SERVER_ERROR, FallbackReason.DEADLINE_MISS, FallbackReason.MALFORMED}
+    {
+        FallbackReason.FORMAT_FAILURE,
+        FallbackReason.SERVER_ERROR,
+        FallbackReason.DEADLINE_MISS,
+        FallbackReason.MALFORMED,
+        FallbackReason.UNACCEPTED_MODEL,
+    }
 )
 
 
@@ -80,9 +87,10 @@ class ServerLiveness:
 
 
 def validate_decision(
-    message: pb.Decision, cart_id: str, epoch: int, seq: int
+    message: pb.Decision, cart_id: str, epoch: int, seq: int, accepted: frozenset[str] = frozenset()
 ) -> tuple[ValidDecision | None, FallbackReason | None, str]:
-    """Check a decoded Decision against the outstanding request and the output schema."""
+    """Check a decoded Decision against the outstanding request and the output schema, and, when
+    ``accepted`` is not empty, that the model version ("name/version") that made it is one of those."""
     if message.cart_id != cart_id or message.epoch != epoch:
         return (
             None,
@@ -106,15 +114,30 @@ def validate_decision(
         return None, FallbackReason.MALFORMED, f"box {box} is not a normalised [x, y, w, h]"
     if not message.model.name or not message.model.version:
         return None, FallbackReason.MALFORMED, "decision does not name the model version that made it"
+    made_by = f"{message.model.name}/{message.model.version}"
+    if accepted and made_by not in accepted:
+        return (
+            None,
+            FallbackReason.UNACCEPTED_MODEL,
+            f"decision from {made_by}; this cart accepts {', '.join(sorted(accepted))}",
+        )
     return ValidDecision(epoch, seq, target, box, action, message), None, ""
 
 
 class InferenceClient:
     """Sends Observations to the pool and returns the first valid Decision by the deadline."""
 
-    def __init__(self, session: zenoh.Session, pool: str, cart_id: str, deadline_s: float) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        pool: str,
+        cart_id: str,
+        deadline_s: float,
+        accept_models: Iterable[str] = (),
+    ) -> None:
         self.cart_id = cart_id
         self.deadline_s = deadline_s
+        self.accept_models = frozenset(accept_models)
         self.liveness = ServerLiveness(session)
         # The query's timeout is the decision deadline: at it Zenoh ends the query with a timeout
         # reply (measured here: 1.5–2 ms late), which is the deadline miss.
@@ -175,7 +198,9 @@ class InferenceClient:
                 discarded[FallbackReason.MALFORMED] += 1
                 details.append("reply is not a Decision")
                 continue
-            valid, invalid, detail = validate_decision(message, self.cart_id, observation.epoch, observation.seq)
+            valid, invalid, detail = validate_decision(
+                message, self.cart_id, observation.epoch, observation.seq, self.accept_models
+            )
             if valid is not None:
                 return InferenceResult(valid, None, time.monotonic() - start, discarded, started_mono=start)
             assert invalid is not None
@@ -199,6 +224,7 @@ class InferenceClient:
                     FallbackReason.STALE,
                     FallbackReason.FORMAT_FAILURE,
                     FallbackReason.SERVER_ERROR,
+                    FallbackReason.UNACCEPTED_MODEL,
                 )
                 if discarded[r]
             ),

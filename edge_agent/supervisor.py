@@ -79,6 +79,7 @@ REQUEST_FAILURE_REASONS: frozenset[FallbackReason] = frozenset(
         FallbackReason.WRONG_EPOCH,
         FallbackReason.FORMAT_FAILURE,
         FallbackReason.SERVER_ERROR,
+        FallbackReason.UNACCEPTED_MODEL,
     }
 )
 

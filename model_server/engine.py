@@ -8,6 +8,12 @@ answers each with a Decision that names the model and carries the server's own t
 
 Deadlines are kept on this host's monotonic clock: a request's deadline is its receipt time plus the
 ``deadline_s`` budget the edge put in the Observation, so no clock is compared across hosts.
+
+Model versions: the worker reads the active backend (and the shadow, if any) once per batch, so
+``swap`` is atomic between batches: a batch already taken finishes on the version it started with,
+and every Decision names the version that computed it. ``release`` waits until no batch uses a
+backend (before it is unloaded). A shadow backend runs on the same live requests after their replies
+are sent; its results are only compared (``ShadowTally``), never returned.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from model_server.backends.base import Backend, BackendRequest, BackendResult
+from model_server.shadow import ShadowTally
 from protos import pb
 from services.codec import CodecError, decode_jpeg
 from services.domain import Stage
@@ -56,7 +63,10 @@ class Engine:
         batch_window_s: float = 0.0,
         max_queue: int = 64,
     ) -> None:
-        self.backend = backend
+        self._backend = backend
+        self._shadow: Backend | None = None
+        self._in_use: set[int] = set()  # id() of the backends the batch in flight uses
+        self.shadow_tally: ShadowTally | None = None
         self.server_id = server_id
         self.metrics = metrics
         self.max_batch_size = max_batch_size
@@ -68,10 +78,51 @@ class Engine:
         self._stopping = False
         self._thread: threading.Thread | None = None
 
-    def start(self) -> None:
-        """Start the worker; the backend is loaded by now, so the model it names is final."""
+    @property
+    def backend(self) -> Backend:
+        """The active backend (what the next batch will run on)."""
+        with self._cond:
+            return self._backend
+
+    @property
+    def shadow(self) -> Backend | None:
+        with self._cond:
+            return self._shadow
+
+    def swap(self, backend: Backend) -> Backend:
+        """Make ``backend`` (loaded and warmed up) the active one from the next batch on; returns the
+        old one. A batch in flight finishes on the old one."""
+        with self._cond:
+            old, self._backend = self._backend, backend
+            if self._shadow is backend:
+                self._shadow, self.shadow_tally = None, None
+        self._export_model()
+        return old
+
+    def set_shadow(self, backend: Backend | None) -> None:
+        """Run ``backend`` on every live batch after the active one's replies (None: stop); new tally."""
+        with self._cond:
+            self._shadow = backend
+            self.shadow_tally = ShadowTally(backend.model) if backend is not None else None
+
+    def release(self, backend: Backend, timeout_s: float = 30.0) -> bool:
+        """Wait until no batch in flight uses ``backend``; False if it is still in use after the timeout."""
+        end = time.monotonic() + timeout_s
+        with self._cond:
+            while id(backend) in self._in_use:
+                remaining = end - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+        return True
+
+    def _export_model(self) -> None:
         model = self.backend.model
         self.metrics.model_info.info({"name": model.name, "version": model.version, "digest": model.digest})
+
+    def start(self) -> None:
+        """Start the worker; the backend is loaded by now, so the model it names is final."""
+        self._export_model()
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name="engine", daemon=True)
         self._thread.start()
@@ -116,7 +167,7 @@ class Engine:
         with self._cond:
             return len(self._waiting)
 
-    def _take_batch(self) -> list[_Pending] | None:
+    def _take_batch(self) -> tuple[list[_Pending], Backend, Backend | None] | None:
         with self._cond:
             while not self._waiting and not self._stopping:
                 self._cond.wait()
@@ -130,17 +181,25 @@ class Engine:
                         break
                     self._cond.wait(remaining)
             carts = list(self._waiting)[: self.max_batch_size]
-            return [self._waiting.pop(cart) for cart in carts]
+            backend, shadow = self._backend, self._shadow
+            self._in_use = {id(backend)} | ({id(shadow)} if shadow is not None else set())
+            return [self._waiting.pop(cart) for cart in carts], backend, shadow
 
     def _run(self) -> None:
         while True:
-            batch = self._take_batch()
-            if batch is None:
+            taken = self._take_batch()
+            if taken is None:
                 return
-            if batch:
-                self._serve(batch)
+            batch, backend, shadow = taken
+            try:
+                if batch:
+                    self._serve(batch, backend, shadow)
+            finally:
+                with self._cond:
+                    self._in_use = set()
+                    self._cond.notify_all()
 
-    def _serve(self, batch: list[_Pending]) -> None:
+    def _serve(self, batch: list[_Pending], backend: Backend, shadow: Backend | None) -> None:
         start = time.monotonic()
         live: list[tuple[_Pending, BackendRequest]] = []
         for item in batch:
@@ -163,9 +222,9 @@ class Engine:
             return
         preprocessed = time.monotonic()
         try:
-            results = self.backend.infer_batch([request for _, request in live])
+            results = backend.infer_batch([request for _, request in live])
         except Exception as exc:  # the backend cannot serve: every request gets an explicit error
-            log.exception("backend %s failed on a batch of %d", self.backend.name, len(live))
+            log.exception("backend %s failed on a batch of %d", backend.name, len(live))
             for item, _ in live:
                 self._answer(item, pb.DECISION_SERVER_ERROR, f"backend error: {exc}", "error")
             return
@@ -197,10 +256,24 @@ class Engine:
                 self.metrics.forward_passes.observe(stats.forward_passes)
             self.metrics.prompt_tokens.inc(stats.prompt_tokens)
             self.metrics.generation_tokens.inc(stats.generated_tokens)
-            self._answer_result(item, result, timings)
+            self._answer_result(item, result, timings, backend)
+        if shadow is not None:
+            self._run_shadow(shadow, live, results)
 
-    def _decision(self, item: _Pending) -> pb.Decision:
-        model = self.backend.model
+    def _run_shadow(
+        self, shadow: Backend, live: list[tuple[_Pending, BackendRequest]], results: list[BackendResult]
+    ) -> None:
+        tally = self.shadow_tally
+        try:
+            shadowed = shadow.infer_batch([request for _, request in live])
+        except Exception:
+            log.exception("shadow backend %s failed on a batch of %d", shadow.name, len(live))
+            shadowed = None
+        if tally is not None and tally.model == shadow.model:
+            tally.add(results, shadowed)
+
+    def _decision(self, item: _Pending, backend: Backend | None = None) -> pb.Decision:
+        model = (backend or self.backend).model
         obs = item.observation
         return pb.Decision(
             cart_id=obs.cart_id,
@@ -216,8 +289,10 @@ class Engine:
         decision.timings.server_id = self.server_id
         self._send(item, decision, outcome)
 
-    def _answer_result(self, item: _Pending, result: BackendResult, timings: pb.ServerTimings) -> None:
-        decision = self._decision(item)
+    def _answer_result(
+        self, item: _Pending, result: BackendResult, timings: pb.ServerTimings, backend: Backend
+    ) -> None:
+        decision = self._decision(item, backend)
         decision.raw_output = result.raw_output
         if result.ok and result.target is not None and result.box is not None and result.action is not None:
             decision.status = pb.DECISION_OK

@@ -10,16 +10,22 @@ Zenoh front end declare itself, and ``/ready`` turns 200. ``run`` blocks until t
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
+from pathlib import Path
 
 import zenoh
 from fastapi import FastAPI
 from prometheus_client import CollectorRegistry
 
+from model_server.admin import AdminFrontend
 from model_server.backends.base import Backend, create_backend
 from model_server.engine import Engine
+from model_server.http_admin import add_admin_routes
 from model_server.http_api import create_app
+from model_server.models import CartWatch, ModelHost, open_version
+from model_server.registry import Registry
 from model_server.zenoh_frontend import ZenohFrontend
 from services.config import ServerConfig
 from services.metrics import ServerMetrics
@@ -35,7 +41,13 @@ class ModelServer:
         self.config = config
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = ServerMetrics(self.registry)
-        self.backend = backend if backend is not None else create_backend(config.backend, **config.backend_options())
+        self.versions = Registry(Path(config.registry)) if config.registry else None
+        if backend is None:
+            if self.versions is not None and config.version:  # verified before a weight is read
+                backend = open_version(self.versions, config.version, config.device or None, config.dtype or None)
+            else:
+                backend = create_backend(config.backend, **config.backend_options())
+        self.backend = backend
         self.warm_up_s = 0.0
         self.engine = Engine(
             self.backend,
@@ -45,8 +57,18 @@ class ModelServer:
             config.batch_window_s,
             config.max_queue,
         )
+        self.host = ModelHost(
+            self.engine,
+            self.versions,
+            config.server_id,
+            device=config.device or None,
+            dtype=config.dtype or None,
+            warm_up=config.warm_up_decisions,
+        )
         self._session: zenoh.Session | None = None
         self._frontend: ZenohFrontend | None = None
+        self._admin: AdminFrontend | None = None
+        self._carts: CartWatch | None = None
         self._http: HttpServer | None = None
 
     def start(self) -> None:
@@ -54,16 +76,20 @@ class ModelServer:
         app = None
         if self.config.http_port:
             app = create_app(self.engine, self.registry, ready=False)
+            token = self.config.admin_token or os.environ.get("BILIVLA_ADMIN_TOKEN", "")
+            add_admin_routes(app, self.host, token)
             self._http = HttpServer(app, self.config.http_host, self.config.http_port)
             self._http.start()
         try:
             self.backend.load()
             started = time.perf_counter()
-            self.backend.warm_up()
+            self.backend.warm_up(self.config.warm_up_decisions)
             self.warm_up_s = time.perf_counter() - started
             log.info("backend %s loaded and warmed up in %.2f s", self.backend.name, self.warm_up_s)
             self.engine.start()
             self._session = open_session(self.config.zenoh)
+            self._carts = self.host.carts = CartWatch(self._session, self.config.cart_state_stale_s)
+            self._admin = AdminFrontend(self._session, self.host, self.config.server_id)
             self._frontend = ZenohFrontend(self._session, self.engine, self.config.pool, self.config.server_id)
         except BaseException:
             self.close()
@@ -84,6 +110,12 @@ class ModelServer:
         if self._frontend is not None:
             self._frontend.close()
             self._frontend = None
+        if self._admin is not None:
+            self._admin.close()
+            self._admin = None
+        if self._carts is not None:
+            self._carts.close()
+            self._carts = None
         self.engine.stop()
         if self._session is not None:
             self._session.close()

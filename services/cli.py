@@ -135,12 +135,15 @@ def serve(
     connect: ConnectOpt = None,
     mode: Annotated[str | None, typer.Option(help="Zenoh mode: peer, client or router.")] = None,
     http_port: Annotated[int | None, typer.Option("--http-port", help="Port of /metrics (0: off).")] = None,
+    registry: Annotated[str | None, typer.Option(help="Model registry directory (remote model operations).")] = None,
+    version: Annotated[str | None, typer.Option(help="Registry version to serve at start: name/version.")] = None,
     set_: SetOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
     """Run a model server answering Observations on bilivla/infer/<pool>."""
     _setup_logging(verbose)
     from model_server.backends.base import BackendError
+    from model_server.registry import RegistryError
     from model_server.server import ModelServer
     from services.zenoh_session import ZenohConnectError
 
@@ -151,12 +154,14 @@ def serve(
         "server_id": server_id,
         "pool": pool,
         "http_port": http_port,
+        "registry": registry,
+        "version": version,
     }
     conf: cfg.ServerConfig = _load(config, cfg.ServerConfig, set_, **direct, **_zenoh_overrides(mode, connect))
     stop = _stop_event()
     try:
         ModelServer(conf).run(stop)
-    except (BackendError, ZenohConnectError) as exc:
+    except (BackendError, RegistryError, ZenohConnectError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
 
@@ -285,7 +290,11 @@ def demo(
         raise typer.Exit(1)
 
 
-model_app = typer.Typer(help="Model checkpoints: build the tiny test checkpoint.", no_args_is_help=True)
+model_app = typer.Typer(
+    help="Model versions: pack into a registry, and list / load / activate / rollback / unload / shadow them "
+    "on a running server over Zenoh; init-tiny builds the tiny test checkpoint.",
+    no_args_is_help=True,
+)
 app.add_typer(model_app, name="model")
 
 
@@ -301,6 +310,192 @@ def model_init_tiny(
 
     init_tiny(out, adapter, seed=seed)
     typer.echo(f"tiny Qwen3-VL written to {out}" + (f", LoRA adapter to {adapter}" if adapter else ""))
+
+
+@model_app.command("pack")
+def model_pack(
+    src: Annotated[Path | None, typer.Argument(help="Checkpoint or LoRA adapter directory (none for reference).")],
+    name: Annotated[str, typer.Option(help="Model name, e.g. bilivla.")],
+    version: Annotated[str, typer.Option(help="Version, e.g. 1.2.")],
+    registry: Annotated[Path, typer.Option(help="Registry root directory.")] = Path("models"),
+    backend: Annotated[str, typer.Option(help="qwen-vl or reference.")] = "qwen-vl",
+    base: Annotated[Path | None, typer.Option(help="Base checkpoint of an adapter (stays where it is).")] = None,
+    notes: Annotated[str, typer.Option(help="Free text: data, training run, who.")] = "",
+    miou: Annotated[float | None, typer.Option(help="Evaluation mIoU in [0, 1].")] = None,
+    pr: Annotated[float | None, typer.Option(help="Evaluation PR in [0, 1].")] = None,
+    sr: Annotated[float | None, typer.Option(help="Evaluation SR in [0, 1].")] = None,
+) -> None:
+    """Pack a checkpoint or adapter into the registry with a manifest of every file's sha256."""
+    from model_server.registry import RegistryError, pack
+
+    figures = {k: v for k, v in {"miou": miou, "pr": pr, "sr": sr}.items() if v is not None}
+    try:
+        manifest = pack(
+            src, registry, name, version, backend=backend, base=base, notes=notes, evaluation=figures or None
+        )
+    except RegistryError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(
+        f"packed {manifest.ref} into {registry / name / version}: {len(manifest.files)} files, "
+        f"digest {manifest.digest[:12]}"
+    )
+
+
+def _format_status(status: Any) -> str:
+    """ModelStatus as the tables an operator reads."""
+    from protos import pb
+
+    def ref(r: Any) -> str:
+        return f"{r.name}/{r.version}" if r.name else "-"
+
+    lines = [
+        f"server {status.server_id}: active {ref(status.active)} ({status.active.digest[:12]}), "
+        f"previous {ref(status.previous)}, shadow {ref(status.shadow)}"
+    ]
+    if status.message:
+        lines.append(status.message)
+    header = f"{'VERSION':<28} {'STATE':<10} {'BACKEND':<10} {'CREATED':<21} {'LOAD s':>6}"
+    header += f" {'mIoU':>5} {'PR':>5} {'SR':>5}  NOTES"
+    lines += ["", header]
+    for v in status.versions:
+        state = pb.VersionState.Name(v.state).removeprefix("VERSION_STATE_").lower() + ("*" if v.previous else "")
+        figures = f"{v.miou:>5.2f} {v.pr:>5.2f} {v.sr:>5.2f}" if v.has_evaluation else f"{'-':>5} {'-':>5} {'-':>5}"
+        load = f"{v.load_s:>6.2f}" if v.load_s else f"{'-':>6}"
+        lines.append(f"{ref(v.ref):<28} {state:<10} {v.backend:<10} {v.created[:19]:<21} {load} {figures}  {v.notes}")
+    lines.append("(* the rollback target)")
+    report = status.shadow_report
+    if report.shadow.name:
+        rate = lambda n: f"{100 * n / report.compared:.1f}%" if report.compared else "-"  # noqa: E731
+        lines += [
+            "",
+            f"shadow {ref(report.shadow)}: {report.compared} compared, action agreement {rate(report.agreed)}, "
+            f"target agreement {rate(report.target_agreed)}, mean IoU {report.mean_iou:.3f}, "
+            f"{report.shadow_failures} shadow failures",
+        ]
+        for pair in sorted(report.confusion, key=lambda p: -p.count)[:10]:
+            active = pb.Action.Name(pair.active).removeprefix("ACTION_").lower()
+            shadow = pb.Action.Name(pair.shadow).removeprefix("ACTION_").lower()
+            lines.append(f"  active {active:<12} shadow {shadow:<12} {pair.count}")
+    lines += [f"problem: {p}" for p in status.problems]
+    return "\n".join(lines)
+
+
+ServerOpt = Annotated[str, typer.Option("--server", help="The model server's id.")]
+ForceOpt = Annotated[bool, typer.Option("--force", help="Even while a cart is autonomous.")]
+TimeoutOpt = Annotated[float, typer.Option("--timeout", help="Seconds to wait for the server (a load may be slow).")]
+
+
+def _model_op(op: Any, server: str, connect: list[str] | None, timeout: float, **fields: Any) -> None:
+    import getpass
+    import socket
+
+    from model_server.admin import send_command
+    from protos import pb
+    from services.zenoh_session import ZenohConnectError, open_session
+
+    command = pb.ModelCommand(op=op, requested_by=f"{getpass.getuser()}@{socket.gethostname()}", **fields)
+    try:
+        session = open_session(cfg.ZenohConfig(mode="client", connect=list(connect or ["tcp/127.0.0.1:7447"])))
+    except ZenohConnectError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    try:
+        status = send_command(session, server, command, timeout)
+    except (TimeoutError, RuntimeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    finally:
+        session.close()
+    if not status.ok:
+        typer.echo(f"refused: {status.error}", err=True)
+        raise typer.Exit(1)
+    typer.echo(_format_status(status))
+
+
+@model_app.command("list")
+def model_list(server: ServerOpt = "server-1", connect: ConnectOpt = None, timeout: TimeoutOpt = 10.0) -> None:
+    """Every version in the server's registry and its state there."""
+    from protos import pb
+
+    _model_op(pb.MODEL_OP_LIST, server, connect, timeout)
+
+
+@model_app.command("status")
+def model_status(server: ServerOpt = "server-1", connect: ConnectOpt = None, timeout: TimeoutOpt = 10.0) -> None:
+    """Active, previous and shadow version, and how the shadow compares."""
+    from protos import pb
+
+    _model_op(pb.MODEL_OP_STATUS, server, connect, timeout)
+
+
+@model_app.command("load")
+def model_load(
+    version: Annotated[str, typer.Argument(help="name/version in the registry.")],
+    server: ServerOpt = "server-1",
+    warm_up: Annotated[int, typer.Option("--warm-up", help="Warm-up decisions (0: the server's default).")] = 0,
+    connect: ConnectOpt = None,
+    timeout: TimeoutOpt = 600.0,
+) -> None:
+    """Verify, load beside the active version and warm up (does not activate)."""
+    from protos import pb
+
+    _model_op(pb.MODEL_OP_LOAD, server, connect, timeout, version=version, warm_up=warm_up)
+
+
+@model_app.command("activate")
+def model_activate(
+    version: Annotated[str, typer.Argument(help="A loaded version.")],
+    server: ServerOpt = "server-1",
+    force: ForceOpt = False,
+    connect: ConnectOpt = None,
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """Serve a loaded version from the next batch on (the current one becomes the rollback target)."""
+    from protos import pb
+
+    _model_op(pb.MODEL_OP_ACTIVATE, server, connect, timeout, version=version, force=force)
+
+
+@model_app.command("rollback")
+def model_rollback(
+    server: ServerOpt = "server-1", force: ForceOpt = False, connect: ConnectOpt = None, timeout: TimeoutOpt = 10.0
+) -> None:
+    """Serve the previous version again."""
+    from protos import pb
+
+    _model_op(pb.MODEL_OP_ROLLBACK, server, connect, timeout, force=force)
+
+
+@model_app.command("unload")
+def model_unload(
+    version: Annotated[str, typer.Argument(help="A loaded, inactive version.")],
+    server: ServerOpt = "server-1",
+    force: Annotated[bool, typer.Option("--force", help="Even the rollback target.")] = False,
+    connect: ConnectOpt = None,
+    timeout: TimeoutOpt = 60.0,
+) -> None:
+    """Free a loaded version's memory."""
+    from protos import pb
+
+    _model_op(pb.MODEL_OP_UNLOAD, server, connect, timeout, version=version, force=force)
+
+
+@model_app.command("shadow")
+def model_shadow(
+    version: Annotated[str, typer.Argument(help="A loaded version ('-' with --stop).")] = "-",
+    server: ServerOpt = "server-1",
+    stop: Annotated[bool, typer.Option("--stop", help="Stop shadowing.")] = False,
+    connect: ConnectOpt = None,
+    timeout: TimeoutOpt = 10.0,
+) -> None:
+    """Run a loaded version on the live requests and compare; its decisions never reach a cart."""
+    from protos import pb
+
+    if not stop and version == "-":
+        typer.echo("error: name the version to shadow, or --stop", err=True)
+        raise typer.Exit(2)
+    _model_op(pb.MODEL_OP_SHADOW, server, connect, timeout, version="" if stop else version, stop=stop)
 
 
 def main() -> None:

@@ -150,6 +150,9 @@ class EdgeConfig:
     # Time from request to a valid decision before the supervisor falls back, seconds.
     decision_deadline_s: float = 0.25
     jpeg_quality: int = 85
+    # Model versions ("name/version") whose decisions this cart executes; any other version's decision
+    # is invalid (the supervisor falls back). Empty: any version the pool serves.
+    accept_models: list[str] = field(default_factory=list)
     # Prometheus /metrics port; 0 turns the exporter off.
     metrics_port: int = 9101
     metrics_host: str = "127.0.0.1"
@@ -170,6 +173,10 @@ class EdgeConfig:
             )
         if not 1 <= self.jpeg_quality <= 100:
             raise ConfigError(f"jpeg_quality must be in 1..100, not {self.jpeg_quality}")
+        for ref in self.accept_models:
+            name, _, version = ref.partition("/")
+            if not name or not version or "/" in version:
+                raise ConfigError(f"accept_models entry {ref!r} must be name/version, e.g. 'bilivla/1.2'")
 
 
 @dataclass
@@ -193,12 +200,25 @@ class ServerConfig:
     # HTTP API and /metrics port; 0 turns HTTP off.
     http_port: int = 0
     http_host: str = "127.0.0.1"
+    # Model registry root (versions packed with `bilivla model pack`); empty: no remote model operations.
+    registry: str = ""
+    # Version to serve at start ("name/version" in the registry); empty: the backend/model above.
+    version: str = ""
+    # Synthetic decisions a version serves after loading, before it counts as loaded.
+    warm_up_decisions: int = 3
+    # Bearer token of the HTTP admin routes; empty: read BILIVLA_ADMIN_TOKEN, and if that is unset too
+    # the admin routes answer 503 (never open without a token).
+    admin_token: str = ""
+    # A cart's EdgeState older than this no longer counts when guarding activation, seconds.
+    cart_state_stale_s: float = 2.0
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
 
     def validate(self) -> None:
         self.zenoh.validate()
-        _positive(self, "max_batch_size", "max_queue")
-        if self.backend == "qwen-vl" and not self.model:
+        _positive(self, "max_batch_size", "max_queue", "warm_up_decisions", "cart_state_stale_s")
+        if self.version and not self.registry:
+            raise ConfigError(f"version = {self.version!r} needs registry = the registry directory")
+        if self.backend == "qwen-vl" and not self.model and not self.version:
             raise ConfigError("backend 'qwen-vl' needs model = the checkpoint directory (--model DIR)")
 
     def backend_options(self) -> dict[str, object]:

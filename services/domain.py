@@ -134,6 +134,7 @@ class FallbackReason(enum.StrEnum):
     WRONG_EPOCH = "wrong_epoch"
     FORMAT_FAILURE = "format_failure"
     SERVER_ERROR = "server_error"
+    UNACCEPTED_MODEL = "unaccepted_model"  # a valid decision from a model version the cart does not accept
     WALL_CONTACT_MODEL = "wall_contact_model"
     WALL_CONTACT_LOCAL = "wall_contact_local"
     CAMERA_STALE = "camera_stale"

@@ -77,6 +77,7 @@ def sim_truth(cart_id: str) -> str:
 
 
 ALIVE_SERVERS = f"{ROOT}/alive/server/*"
+ALL_CART_STATES = f"{ROOT}/cart/*/state"
 ALIVE_CARTS = f"{ROOT}/alive/cart/*"
 
 

@@ -91,6 +91,40 @@ def _examples() -> list[object]:
             joints=joints,
             depth_mm=12.5,
         ),
+        pb.ModelCommand(op=pb.MODEL_OP_LOAD, version="bilivla/1.1", force=True, requested_by="ops@gpu-box", warm_up=3),
+        pb.ModelStatus(
+            ok=True,
+            server_id="gpu-1",
+            active=model,
+            previous=model,
+            shadow=model,
+            versions=[
+                pb.ModelVersion(
+                    ref=model,
+                    backend="qwen-vl",
+                    state=pb.VERSION_STATE_ACTIVE,
+                    created="2026-12-13T00:00:00Z",
+                    notes="SFT + GRPO",
+                    has_evaluation=True,
+                    miou=0.61,
+                    pr=0.8,
+                    sr=0.7,
+                    load_s=4.5,
+                    previous=True,
+                )
+            ],
+            shadow_report=pb.ShadowReport(
+                shadow=model,
+                compared=10,
+                agreed=9,
+                mean_iou=0.8,
+                shadow_failures=1,
+                confusion=[pb.ActionPair(active=pb.ACTION_FORWARD, shadow=pb.ACTION_LEFT, count=1)],
+                target_agreed=10,
+            ),
+            problems=["bilivla/broken: manifest.json: missing key 'files'"],
+            message="activated bilivla/1.1",
+        ),
     ]
 
 
@@ -107,6 +141,7 @@ def test_round_trip(message) -> None:  # type: ignore[no-untyped-def]
 def test_every_contract_message_has_an_example() -> None:
     names = {type(m).__name__ for m in _examples()}
     required = {"Observation", "Decision", "StageCommand", "Control", "EdgeState", "ExecutedDecision", "SimTruth"}
+    required |= {"ModelCommand", "ModelStatus"}
     assert required <= names
 
 

@@ -65,6 +65,7 @@ REQUEST_FAILURES = (
     FallbackReason.WRONG_EPOCH,
     FallbackReason.FORMAT_FAILURE,
     FallbackReason.SERVER_ERROR,
+    FallbackReason.UNACCEPTED_MODEL,
 )
 
 

@@ -79,12 +79,15 @@ class Backend(ABC):
     def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
         """One result per request, in order."""
 
-    def warm_up(self) -> None:
-        """Serve one synthetic 640×480 frame per stage, so the first operator's frame does not pay for
-        lazy initialisation (kernels, caches). Raises ``BackendError`` if the backend cannot answer."""
+    def warm_up(self, decisions: int = 3) -> None:
+        """Serve ``decisions`` synthetic 640×480 frames, one stage after another, so the first operator's
+        frame does not pay for lazy initialisation (kernels, caches). Raises ``BackendError`` if the
+        backend cannot answer."""
         frame = np.zeros((480, 640, 3), dtype=np.uint8)
         frame[120:360, 160:480] = 96  # not a blank image: some processors special-case constant input
-        for stage in Stage:
+        stages = list(Stage)
+        for index in range(decisions):
+            stage = stages[index % len(stages)]
             try:
                 results = self.infer_batch([BackendRequest(frame, stage, stage.instruction)])
             except BackendError:
@@ -93,6 +96,9 @@ class Backend(ABC):
                 raise BackendError(f"warm-up on a {stage.value} frame failed: {exc}") from exc
             if len(results) != 1:
                 raise BackendError(f"warm-up on a {stage.value} frame returned {len(results)} results, not 1")
+
+    def unload(self) -> None:  # noqa: B027 - optional hook
+        """Free what ``load`` took (device memory); the backend is not used afterwards."""
 
 
 BACKENDS: dict[str, str] = {

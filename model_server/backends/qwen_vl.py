@@ -135,6 +135,15 @@ class QwenVLBackend(Backend):
             self.load_adapter(str(self._initial_adapter), "default")
         self.load_s = time.perf_counter() - started
 
+    def unload(self) -> None:
+        import gc
+
+        self._model = None
+        self._mask_cache.clear()
+        gc.collect()
+        if self.device.type == "cuda":
+            torch.cuda.empty_cache()
+
     def _read_chat_template(self) -> str:
         path = self.model_dir / "chat_template.jinja"
         if not path.is_file():

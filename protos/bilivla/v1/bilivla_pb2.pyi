@@ -62,6 +62,7 @@ class FallbackReason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     FALLBACK_EXHAUSTED: _ClassVar[FallbackReason]
     FALLBACK_SERVER_ERROR: _ClassVar[FallbackReason]
     FALLBACK_DRIVE_FAULT: _ClassVar[FallbackReason]
+    FALLBACK_UNACCEPTED_MODEL: _ClassVar[FallbackReason]
 
 class DecisionStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -79,6 +80,25 @@ class ControlCommand(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     CONTROL_RESUME: _ClassVar[ControlCommand]
     CONTROL_ESTOP: _ClassVar[ControlCommand]
     CONTROL_RESET: _ClassVar[ControlCommand]
+
+class ModelOp(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    MODEL_OP_UNSPECIFIED: _ClassVar[ModelOp]
+    MODEL_OP_LIST: _ClassVar[ModelOp]
+    MODEL_OP_STATUS: _ClassVar[ModelOp]
+    MODEL_OP_LOAD: _ClassVar[ModelOp]
+    MODEL_OP_ACTIVATE: _ClassVar[ModelOp]
+    MODEL_OP_ROLLBACK: _ClassVar[ModelOp]
+    MODEL_OP_UNLOAD: _ClassVar[ModelOp]
+    MODEL_OP_SHADOW: _ClassVar[ModelOp]
+
+class VersionState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    VERSION_STATE_UNSPECIFIED: _ClassVar[VersionState]
+    VERSION_STATE_AVAILABLE: _ClassVar[VersionState]
+    VERSION_STATE_LOADED: _ClassVar[VersionState]
+    VERSION_STATE_ACTIVE: _ClassVar[VersionState]
+    VERSION_STATE_SHADOW: _ClassVar[VersionState]
 ACTION_UNSPECIFIED: Action
 ACTION_LEFT_UP: Action
 ACTION_LEFT_DOWN: Action
@@ -120,6 +140,7 @@ FALLBACK_CAMERA_STALE: FallbackReason
 FALLBACK_EXHAUSTED: FallbackReason
 FALLBACK_SERVER_ERROR: FallbackReason
 FALLBACK_DRIVE_FAULT: FallbackReason
+FALLBACK_UNACCEPTED_MODEL: FallbackReason
 DECISION_STATUS_UNSPECIFIED: DecisionStatus
 DECISION_OK: DecisionStatus
 DECISION_FORMAT_FAILURE: DecisionStatus
@@ -131,6 +152,19 @@ CONTROL_PAUSE: ControlCommand
 CONTROL_RESUME: ControlCommand
 CONTROL_ESTOP: ControlCommand
 CONTROL_RESET: ControlCommand
+MODEL_OP_UNSPECIFIED: ModelOp
+MODEL_OP_LIST: ModelOp
+MODEL_OP_STATUS: ModelOp
+MODEL_OP_LOAD: ModelOp
+MODEL_OP_ACTIVATE: ModelOp
+MODEL_OP_ROLLBACK: ModelOp
+MODEL_OP_UNLOAD: ModelOp
+MODEL_OP_SHADOW: ModelOp
+VERSION_STATE_UNSPECIFIED: VersionState
+VERSION_STATE_AVAILABLE: VersionState
+VERSION_STATE_LOADED: VersionState
+VERSION_STATE_ACTIVE: VersionState
+VERSION_STATE_SHADOW: VersionState
 
 class JointState(_message.Message):
     __slots__ = ("theta_x", "theta_y", "theta_z")
@@ -355,3 +389,97 @@ class SimTruth(_message.Message):
     joints: JointState
     depth_mm: float
     def __init__(self, cart_id: _Optional[str] = ..., seq: _Optional[int] = ..., wall_contact: _Optional[bool] = ..., entry_reached: _Optional[bool] = ..., calculus_discovered: _Optional[bool] = ..., calculus_centred: _Optional[bool] = ..., boxes: _Optional[_Iterable[_Union[TargetBox, _Mapping]]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., depth_mm: _Optional[float] = ...) -> None: ...
+
+class ModelCommand(_message.Message):
+    __slots__ = ("op", "version", "force", "requested_by", "warm_up", "stop")
+    OP_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    FORCE_FIELD_NUMBER: _ClassVar[int]
+    REQUESTED_BY_FIELD_NUMBER: _ClassVar[int]
+    WARM_UP_FIELD_NUMBER: _ClassVar[int]
+    STOP_FIELD_NUMBER: _ClassVar[int]
+    op: ModelOp
+    version: str
+    force: bool
+    requested_by: str
+    warm_up: int
+    stop: bool
+    def __init__(self, op: _Optional[_Union[ModelOp, str]] = ..., version: _Optional[str] = ..., force: _Optional[bool] = ..., requested_by: _Optional[str] = ..., warm_up: _Optional[int] = ..., stop: _Optional[bool] = ...) -> None: ...
+
+class ModelVersion(_message.Message):
+    __slots__ = ("ref", "backend", "state", "created", "notes", "has_evaluation", "miou", "pr", "sr", "load_s", "previous")
+    REF_FIELD_NUMBER: _ClassVar[int]
+    BACKEND_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    CREATED_FIELD_NUMBER: _ClassVar[int]
+    NOTES_FIELD_NUMBER: _ClassVar[int]
+    HAS_EVALUATION_FIELD_NUMBER: _ClassVar[int]
+    MIOU_FIELD_NUMBER: _ClassVar[int]
+    PR_FIELD_NUMBER: _ClassVar[int]
+    SR_FIELD_NUMBER: _ClassVar[int]
+    LOAD_S_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_FIELD_NUMBER: _ClassVar[int]
+    ref: ModelRef
+    backend: str
+    state: VersionState
+    created: str
+    notes: str
+    has_evaluation: bool
+    miou: float
+    pr: float
+    sr: float
+    load_s: float
+    previous: bool
+    def __init__(self, ref: _Optional[_Union[ModelRef, _Mapping]] = ..., backend: _Optional[str] = ..., state: _Optional[_Union[VersionState, str]] = ..., created: _Optional[str] = ..., notes: _Optional[str] = ..., has_evaluation: _Optional[bool] = ..., miou: _Optional[float] = ..., pr: _Optional[float] = ..., sr: _Optional[float] = ..., load_s: _Optional[float] = ..., previous: _Optional[bool] = ...) -> None: ...
+
+class ActionPair(_message.Message):
+    __slots__ = ("active", "shadow", "count")
+    ACTIVE_FIELD_NUMBER: _ClassVar[int]
+    SHADOW_FIELD_NUMBER: _ClassVar[int]
+    COUNT_FIELD_NUMBER: _ClassVar[int]
+    active: Action
+    shadow: Action
+    count: int
+    def __init__(self, active: _Optional[_Union[Action, str]] = ..., shadow: _Optional[_Union[Action, str]] = ..., count: _Optional[int] = ...) -> None: ...
+
+class ShadowReport(_message.Message):
+    __slots__ = ("shadow", "compared", "agreed", "mean_iou", "shadow_failures", "confusion", "target_agreed")
+    SHADOW_FIELD_NUMBER: _ClassVar[int]
+    COMPARED_FIELD_NUMBER: _ClassVar[int]
+    AGREED_FIELD_NUMBER: _ClassVar[int]
+    MEAN_IOU_FIELD_NUMBER: _ClassVar[int]
+    SHADOW_FAILURES_FIELD_NUMBER: _ClassVar[int]
+    CONFUSION_FIELD_NUMBER: _ClassVar[int]
+    TARGET_AGREED_FIELD_NUMBER: _ClassVar[int]
+    shadow: ModelRef
+    compared: int
+    agreed: int
+    mean_iou: float
+    shadow_failures: int
+    confusion: _containers.RepeatedCompositeFieldContainer[ActionPair]
+    target_agreed: int
+    def __init__(self, shadow: _Optional[_Union[ModelRef, _Mapping]] = ..., compared: _Optional[int] = ..., agreed: _Optional[int] = ..., mean_iou: _Optional[float] = ..., shadow_failures: _Optional[int] = ..., confusion: _Optional[_Iterable[_Union[ActionPair, _Mapping]]] = ..., target_agreed: _Optional[int] = ...) -> None: ...
+
+class ModelStatus(_message.Message):
+    __slots__ = ("ok", "error", "server_id", "active", "previous", "shadow", "versions", "shadow_report", "problems", "message")
+    OK_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
+    ACTIVE_FIELD_NUMBER: _ClassVar[int]
+    PREVIOUS_FIELD_NUMBER: _ClassVar[int]
+    SHADOW_FIELD_NUMBER: _ClassVar[int]
+    VERSIONS_FIELD_NUMBER: _ClassVar[int]
+    SHADOW_REPORT_FIELD_NUMBER: _ClassVar[int]
+    PROBLEMS_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    ok: bool
+    error: str
+    server_id: str
+    active: ModelRef
+    previous: ModelRef
+    shadow: ModelRef
+    versions: _containers.RepeatedCompositeFieldContainer[ModelVersion]
+    shadow_report: ShadowReport
+    problems: _containers.RepeatedScalarFieldContainer[str]
+    message: str
+    def __init__(self, ok: _Optional[bool] = ..., error: _Optional[str] = ..., server_id: _Optional[str] = ..., active: _Optional[_Union[ModelRef, _Mapping]] = ..., previous: _Optional[_Union[ModelRef, _Mapping]] = ..., shadow: _Optional[_Union[ModelRef, _Mapping]] = ..., versions: _Optional[_Iterable[_Union[ModelVersion, _Mapping]]] = ..., shadow_report: _Optional[_Union[ShadowReport, _Mapping]] = ..., problems: _Optional[_Iterable[str]] = ..., message: _Optional[str] = ...) -> None: ...

@@ -1,8 +1,10 @@
 """The engine: one request queue that every front end feeds, micro-batched across carts.
 
 A worker thread takes the oldest request, gathers what else is already queued or arrives within
-``batch_window_s`` (0 by default: never wait, batches form while the backend is busy; up to
-``max_batch_size``), answers at once every request whose deadline has already passed
+``batch_window_s`` (0 by default: batches form while the backend is busy; up to ``max_batch_size``)
+or, without a window, waits at most ``cohort_wait_s`` (2 ms) for the carts of the previous batch to
+resubmit (closed-loop carts would otherwise alternate between two half-size batches), answers at
+once every request whose deadline has already passed
 (``DECISION_DEADLINE_EXCEEDED``, no compute spent), decodes the rest, runs the backend on the batch and
 answers each with a Decision that names the model and carries the server's own timings.
 
@@ -62,6 +64,7 @@ class Engine:
         max_batch_size: int = 8,
         batch_window_s: float = 0.0,
         max_queue: int = 64,
+        cohort_wait_s: float = 0.002,
     ) -> None:
         self._backend = backend
         self._shadow: Backend | None = None
@@ -72,6 +75,8 @@ class Engine:
         self.max_batch_size = max_batch_size
         self.batch_window_s = batch_window_s
         self.max_queue = max_queue
+        self.cohort_wait_s = cohort_wait_s
+        self._last_carts: set[str] = set()  # the carts of the batch before: they are about to resubmit
         # Insertion-ordered: the oldest waiting cart first. Keyed by cart: one waiting request each.
         self._waiting: dict[str, _Pending] = {}
         self._cond = threading.Condition()
@@ -180,7 +185,21 @@ class Engine:
                     if remaining <= 0:
                         break
                     self._cond.wait(remaining)
+            elif self.cohort_wait_s > 0 and len(self._waiting) < self.max_batch_size:
+                # The carts just answered usually resubmit within a millisecond or two: wait that long
+                # (at most) for them rather than start a half-empty batch and leave them to the next one.
+                end = time.monotonic() + self.cohort_wait_s
+                while (
+                    self._last_carts - self._waiting.keys()
+                    and len(self._waiting) < self.max_batch_size
+                    and not self._stopping
+                ):
+                    remaining = end - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    self._cond.wait(remaining)
             carts = list(self._waiting)[: self.max_batch_size]
+            self._last_carts = set(carts)
             backend, shadow = self._backend, self._shadow
             self._in_use = {id(backend)} | ({id(shadow)} if shadow is not None else set())
             return [self._waiting.pop(cart) for cart in carts], backend, shadow

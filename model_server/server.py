@@ -56,6 +56,7 @@ class ModelServer:
             config.max_batch_size,
             config.batch_window_s,
             config.max_queue,
+            config.cohort_wait_s,
         )
         self.host = ModelHost(
             self.engine,

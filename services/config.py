@@ -195,6 +195,8 @@ class ServerConfig:
     max_batch_size: int = 8
     # How long the engine waits to fill a batch once a request is queued, seconds.
     batch_window_s: float = 0.0
+    # Without a window: how long the engine waits for the carts of the previous batch to resubmit, seconds.
+    cohort_wait_s: float = 0.002
     # Most requests that may wait (one per cart); past it a request is refused at once as overloaded.
     max_queue: int = 64
     # HTTP API and /metrics port; 0 turns HTTP off.

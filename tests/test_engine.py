@@ -371,3 +371,30 @@ def test_format_failures_are_counted() -> None:
     engine.stop()
     assert got[0].status == pb.DECISION_FORMAT_FAILURE
     assert registry.get_sample_value("bilivla_server_format_failures_total") == 1
+
+
+def test_closed_loop_carts_are_batched_together() -> None:
+    """Two carts that resubmit shortly after each answer share a batch: the engine waits (bounded)
+    for the carts of the previous batch instead of starting a half-empty one."""
+    registry = CollectorRegistry()
+    backend = ScriptedBackend(delay_s=0.01)
+    engine = _engine(backend, registry, cohort_wait_s=0.05)
+    answered: list[pb.Decision] = []
+    done = threading.Event()
+
+    def reply(decision: pb.Decision) -> None:
+        answered.append(decision)
+        if len(answered) >= 20:
+            done.set()
+            return
+        resubmit = threading.Timer(
+            0.002, engine.submit, (_observation(decision.seq + 2, cart_id=decision.cart_id), reply)
+        )
+        resubmit.start()
+
+    engine.submit(_observation(1, cart_id="cart-a"), reply)
+    engine.submit(_observation(2, cart_id="cart-b"), reply)
+    assert done.wait(10)
+    engine.stop()
+    assert all(d.status == pb.DECISION_OK for d in answered)
+    assert backend.batches[1:10] == [2] * 9, backend.batches

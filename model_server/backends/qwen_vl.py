@@ -37,6 +37,7 @@ from model_server.backends.base import (
 )
 from model_server.decision_schema import DecisionGrammar, FormatFailure, GrammarState, parse_decision
 from model_server.prompt import PROMPT_VERSION, build_prompt
+from services.domain import Stage
 
 IMAGE_PAD = "<|image_pad|>"
 
@@ -140,6 +141,7 @@ class QwenVLBackend(Backend):
 
         self._model = None
         self._mask_cache.clear()
+        self._forced_cache.clear()
         gc.collect()
         if self.device.type == "cuda":
             torch.cuda.empty_cache()
@@ -162,6 +164,9 @@ class QwenVLBackend(Backend):
             if text and set(text) <= alphabet:
                 self._candidates.append((token_id, text))
         self._mask_cache: dict[GrammarState, tuple[torch.Tensor, list[str]]] = {}
+        # After a free token: the forced run's token ids and the state after it, per state.
+        self._forced_cache: dict[GrammarState, tuple[list[int], GrammarState | None]] = {}
+        self._prompt_cache: dict[tuple[Stage, int], list[int]] = {}
 
     def load_adapter(self, adapter_dir: str, name: str) -> None:
         """Add a LoRA adapter under ``name`` and make it active; raises ``BackendError``."""
@@ -239,16 +244,20 @@ class QwenVLBackend(Backend):
         vision = self.image_processor(images=[rgb], return_tensors="pt")
         merge = int(self.image_processor.merge_size)
         image_tokens = int(vision["image_grid_thw"][0].prod()) // (merge * merge)
-        messages = [
-            {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": build_prompt(request.stage)}]}
-        ]
-        text: str = self.tokenizer.apply_chat_template(
-            messages, chat_template=self.chat_template, add_generation_prompt=True, tokenize=False
-        )
-        text = text.replace(IMAGE_PAD, IMAGE_PAD * image_tokens, 1)
-        ids = self.tokenizer.encode(text, add_special_tokens=False)
-        ids += self.tokenizer.encode(self.grammar.forced_text(self.grammar.start), add_special_tokens=False)
-        return ids, dict(vision)
+        key = (request.stage, image_tokens)
+        ids = self._prompt_cache.get(key)
+        if ids is None:  # the text depends only on the stage and the image's size
+            messages = [
+                {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": build_prompt(request.stage)}]}
+            ]
+            text: str = self.tokenizer.apply_chat_template(
+                messages, chat_template=self.chat_template, add_generation_prompt=True, tokenize=False
+            )
+            text = text.replace(IMAGE_PAD, IMAGE_PAD * image_tokens, 1)
+            ids = self.tokenizer.encode(text, add_special_tokens=False)
+            ids += self.tokenizer.encode(self.grammar.forced_text(self.grammar.start), add_special_tokens=False)
+            self._prompt_cache[key] = ids
+        return list(ids), dict(vision)
 
     def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
         if self._model is None:
@@ -299,6 +308,7 @@ class QwenVLBackend(Backend):
             pixel_values=pixel_values,
             image_grid_thw=grid,
             mm_token_type_ids=mm_types,
+            logits_to_keep=1,  # only the last position's logits: the rest would be vocab × prompt length
         )
         stats.forward_passes = 1
         cache, logits = out.past_key_values, out.logits[:, -1, :]
@@ -361,10 +371,16 @@ class QwenVLBackend(Backend):
         row.state = self.grammar.advance(row.state, texts[best])
         chunk = [int(ids[best])]
         if row.state is not None:
-            forced = self.grammar.forced_text(row.state)
-            if forced:
-                chunk += self.tokenizer.encode(forced, add_special_tokens=False)
-                row.state = self.grammar.advance(row.state, forced)
+            cached = self._forced_cache.get(row.state)
+            if cached is None:
+                forced = self.grammar.forced_text(row.state)
+                forced_ids = self.tokenizer.encode(forced, add_special_tokens=False) if forced else []
+                cached = self._forced_cache[row.state] = (
+                    forced_ids,
+                    self.grammar.advance(row.state, forced) if forced else row.state,
+                )
+            chunk += cached[0]
+            row.state = cached[1]
         row.tokens += chunk
         if row.state is None or self.grammar.is_complete(row.state):
             row.done = True

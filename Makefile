@@ -25,7 +25,7 @@ test: setup
 
 lint: setup
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/mypy protos services edge_agent model_server sim bench
+	$(VENV)/bin/mypy protos services edge_agent model_server sim bench evaluation training
 
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
 bench: setup

@@ -498,6 +498,37 @@ def model_shadow(
     _model_op(pb.MODEL_OP_SHADOW, server, connect, timeout, version="" if stop else version, stop=stop)
 
 
+certs_app = typer.Typer(help="Certificates of the deployment's Zenoh network (mTLS + access control).")
+app.add_typer(certs_app, name="certs")
+
+
+@certs_app.command("init")
+def certs_init(
+    directory: Annotated[Path, typer.Argument(help="Where to write the CA and the certificates.")] = Path(
+        "deploy/certs"
+    ),
+    identity: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--identity",
+            help="role:name[@host,…] (roles: edge, server, operator, admin, router); default: the example "
+            "deployment's identities, which deploy/zenoh/*.json5 name.",
+        ),
+    ] = None,
+) -> None:
+    """Create a CA (once) and a certificate per identity; the common name is the role the routers check."""
+    from services.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
+
+    try:
+        written = init_certs(directory, [parse_identity(i) for i in identity or DEFAULT_IDENTITIES])
+    except CertError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    for path in written:
+        typer.echo(f"wrote {path} and its key")
+    typer.echo(f"CA: {directory / 'ca.pem'} (keep {directory / 'ca-key.pem'} offline)")
+
+
 def main() -> None:
     app()
 

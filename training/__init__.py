@@ -1,0 +1,1 @@
+"""Training of the baselines and of BiliVLA (IL CNN, SFT, GRPO)."""

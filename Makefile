@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 setup: $(STAMP)
+	@scripts/install-prometheus.sh
 
 ## The closed loop on the simulated phantom: router, model server and edge agent on loopback.
 demo: setup

@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 	@scripts/install-prometheus.sh
+	@scripts/install-browser.sh
 
 ## The closed loop on the simulated phantom: router, model server and edge agent on loopback.
 demo: setup
@@ -32,6 +33,8 @@ lint: setup
 bench: setup
 	$(PY) bench/loop_latency.py --out artifacts/bench/loop_latency.json
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
+	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
+	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

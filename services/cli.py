@@ -266,6 +266,13 @@ def control(
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
 
 
+from services.console import console as _console_command  # noqa: E402 - the CLI's commands, in order
+from services.status_cli import status as _status_command  # noqa: E402
+
+app.command("console")(_console_command)
+app.command("status")(_status_command)
+
+
 @app.command()
 def demo(
     seed: Annotated[int, typer.Option(help="Simulator seed.")] = 7,

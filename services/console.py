@@ -1,0 +1,453 @@
+"""``bilivla console``: the operator's web console, a small FastAPI service beside the edge agent.
+
+It opens its own Zenoh client session, watches one cart (``services.cart_watch``) and pushes to
+every browser over one WebSocket (``/ws``):
+
+* text frames: ``{"type": "status", …}`` snapshots (coalesced, at most ``status_hz`` a second plus
+  one per change; also the browser's heartbeat) and ``{"type": "ack", …}`` for its commands;
+* binary frames: the newest preview JPEG as ``[u32 big-endian header length][header JSON][JPEG]``,
+  header ``{"seq": N}``. Binary, not base64: a third fewer bytes and no string decode in the page.
+
+Browser → service: ``{"type": "command", "id": n, "control": "estop"}`` or ``… "stage": "lumen"``;
+the service sends them with ``CartLink`` as operator "console". ``POST /api/control/{command}`` and
+``POST /api/stage/{stage}`` do the same over plain HTTP (the page's estop falls back to it while its
+WebSocket reconnects). Commands need a same-origin browser (Origin header) and, over HTTP, the
+``X-Bilivla-Console`` header, so another web page cannot command the cart through the operator's browser.
+
+The overlays of the paper's Fig. 5 are drawn in the page on a canvas above the untouched JPEG
+(``console_static/overlay.js``, the twin of ``services/overlay.py``): the service stays free of
+OpenCV and image work, the overlay of frame N appears when ExecutedDecision N arrives (after the
+frame), and the supervisor's override is a DOM banner that cannot be mistaken for model output.
+
+Safety: the service never sends anything on its own (no command on connect, disconnect, reconnect
+or exit; nothing queued is replayed), so losing the browser or this service moves nothing. Estop is
+accepted in every state, including while the page believes the edge is lost.
+
+Raises at start: ``ConsoleStartError`` (no router, a bad cart config, the port taken).
+"""
+
+# No `from __future__ import annotations` here: FastAPI reads the route handlers' annotations at
+# run time, and they name classes imported inside ``Console.app`` (FastAPI is imported lazily so that
+# `bilivla --help` and the edge's install need no web stack).
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import socket
+import struct
+import threading
+from collections import deque
+from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+from urllib.parse import urlparse
+
+import typer
+
+from services.config import ConfigError, EdgeConfig, KinematicsConfig, ZenohConfig, load
+from services.domain import ControlCommand, Stage
+
+if TYPE_CHECKING:
+    import zenoh
+    from fastapi import FastAPI, WebSocket
+
+
+log = logging.getLogger("bilivla.console")
+
+STATIC = Path(__file__).with_name("console_static")
+COMMAND_HEADER = "x-bilivla-console"
+
+
+class ConsoleStartError(RuntimeError):
+    """The console could not start; the message says what to check."""
+
+
+@dataclass
+class ConsoleSettings:
+    # The cart this console watches and commands.
+    cart_id: str = "cart-1"
+    # Where the page is served (loopback by default: the console has no login of its own).
+    host: str = "127.0.0.1"
+    port: int = 8090
+    # Host names the page may be reached by besides loopback and ``host`` (the cart's name on the OR
+    # network); any other Host header is refused, so a web page cannot reach the console by DNS rebinding.
+    allowed_hosts: list[str] = field(default_factory=list)
+    # Zenoh router(s) to connect to as a client.
+    connect: list[str] = field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    # No EdgeState for this long (or the liveliness token gone): the page shows EDGE LOST.
+    state_timeout_s: float = 1.0
+    # Status snapshots per second to each browser (also the page's own link heartbeat).
+    status_hz: float = 10.0
+    # Joint limits and decision deadline shown against the live values (from the cart's config file).
+    limits: KinematicsConfig = field(default_factory=KinematicsConfig)
+    decision_deadline_s: float | None = None
+    # Where the limits came from, shown in the page ("defaults" or the cart config's path).
+    limits_source: str = "defaults"
+
+
+def parse_command(message: dict[str, Any]) -> ControlCommand | Stage:
+    """The control or stage a browser message asks for. Raises ``ValueError`` with the reason."""
+    if "control" in message:
+        try:
+            return ControlCommand(str(message["control"]).strip().lower())
+        except ValueError:
+            raise ValueError(f"unknown control {message['control']!r}: enable, pause, resume, estop or reset") from None
+    if "stage" in message:
+        return Stage.parse(str(message["stage"]))
+    raise ValueError("a command names either 'control' or 'stage'")
+
+
+def same_origin(headers: Any) -> bool:
+    """True when a request carries no Origin (not a browser) or the page's own origin."""
+    origin = headers.get("origin")
+    return origin is None or urlparse(origin).netloc == headers.get("host")
+
+
+def frame_message(seq: int, jpeg: bytes) -> bytes:
+    header = json.dumps({"seq": seq}).encode()
+    return struct.pack(">I", len(header)) + header + jpeg
+
+
+class _Viewer:
+    """One browser: what it still has to be sent (newest status and frame only, acks in order)."""
+
+    def __init__(self) -> None:
+        self.wake = asyncio.Event()
+        self.status_due = True
+        self.frame_due = True
+        self.sent_frame: tuple[int, float] | None = None
+        self.acks: deque[dict[str, Any]] = deque(maxlen=64)
+
+
+class Console:
+    """The service: a CartWatch and a CartLink on one Zenoh session, and the FastAPI app on top."""
+
+    def __init__(self, settings: ConsoleSettings, session: "zenoh.Session") -> None:
+        from services.cart_watch import CartWatch
+        from services.operator import CartLink
+
+        self.settings = settings
+        self.session = session
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._viewers: set[_Viewer] = set()
+        # Zenoh puts with congestion control BLOCK must never stall the event loop; one thread per
+        # topic keeps each topic's commands in order and a stuck stage put from delaying an estop.
+        self._control_thread = ThreadPoolExecutor(1, thread_name_prefix="console-control")
+        self._stage_thread = ThreadPoolExecutor(1, thread_name_prefix="console-stage")
+        self.link: CartLink = CartLink(session, settings.cart_id, operator_id="console")
+        self.watch: CartWatch = CartWatch(
+            session,
+            settings.cart_id,
+            settings.limits,
+            state_timeout_s=settings.state_timeout_s,
+            decision_deadline_s=settings.decision_deadline_s,
+            on_change=self._on_change,
+        )
+
+    # ------------------------------------------------------------------ Zenoh thread → event loop
+    def _on_change(self, kind: str) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is shutting down
+            loop.call_soon_threadsafe(self._mark, kind)
+
+    def _mark(self, kind: str) -> None:
+        for viewer in self._viewers:
+            if kind == "frame":
+                viewer.frame_due = True
+            else:
+                viewer.status_due = True
+            viewer.wake.set()
+
+    async def _tick(self) -> None:
+        period = 1.0 / self.settings.status_hz
+        while True:
+            await asyncio.sleep(period)
+            self._mark("tick")
+
+    def snapshot(self) -> dict[str, Any]:
+        snap = self.watch.snapshot()
+        snap["limits"]["source"] = self.settings.limits_source
+        return snap
+
+    # ------------------------------------------------------------------ commands
+    async def command(self, target: ControlCommand | Stage, origin: str) -> None:
+        """Send one command to the cart (in its topic's thread). Raises what CartLink raises."""
+        assert self._loop is not None
+        if isinstance(target, ControlCommand):
+            log.info("control %s from the console (%s)", target.value, origin)
+            reason = f"console {origin}"
+            await self._loop.run_in_executor(self._control_thread, self.link.send_control, target, reason)
+        else:
+            log.info("stage %s from the console (%s)", target.value, origin)
+            await self._loop.run_in_executor(self._stage_thread, self.link.send_stage, target, "")
+
+    # ------------------------------------------------------------------ the web app
+    def app(self) -> "FastAPI":
+        from fastapi import FastAPI, HTTPException, Request, WebSocket
+        from fastapi.responses import FileResponse, JSONResponse
+        from fastapi.staticfiles import StaticFiles
+        from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+        @contextlib.asynccontextmanager
+        async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+            self._loop = asyncio.get_running_loop()
+            tick = asyncio.create_task(self._tick())
+            try:
+                yield
+            finally:
+                tick.cancel()
+                self._loop = None
+
+        app = FastAPI(title="BiliVLA console", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+        hosts = {"127.0.0.1", "localhost", self.settings.host, *self.settings.allowed_hosts}
+        app.add_middleware(TrustedHostMiddleware, allowed_hosts=sorted(hosts))
+
+        @app.get("/", include_in_schema=False)
+        async def index() -> FileResponse:
+            return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+
+        @app.get("/api/status")
+        async def status() -> JSONResponse:
+            return JSONResponse(self.snapshot())
+
+        async def http_command(request: Request, target: ControlCommand | Stage) -> JSONResponse:
+            if not same_origin(request.headers) or COMMAND_HEADER not in request.headers:
+                raise HTTPException(403, f"commands need the page's origin and the {COMMAND_HEADER} header")
+            client = request.client.host if request.client else "?"
+            await self.command(target, f"http {client}")
+            return JSONResponse({"ok": True, "sent": target.value})
+
+        @app.post("/api/control/{name}")
+        async def control(name: str, request: Request) -> JSONResponse:
+            try:
+                target = parse_command({"control": name})
+            except ValueError as exc:
+                raise HTTPException(400, str(exc)) from exc
+            return await http_command(request, target)
+
+        @app.post("/api/stage/{name}")
+        async def stage(name: str, request: Request) -> JSONResponse:
+            try:
+                target = parse_command({"stage": name})
+            except ValueError as exc:
+                raise HTTPException(400, str(exc)) from exc
+            return await http_command(request, target)
+
+        @app.websocket("/ws")
+        async def ws(websocket: WebSocket) -> None:
+            if not same_origin(websocket.headers):
+                await websocket.close(code=1008, reason="cross-origin console connection refused")
+                return
+            await websocket.accept()
+            await self._serve_viewer(websocket)
+
+        app.mount("/static", StaticFiles(directory=STATIC), name="static")
+        return app
+
+    async def _serve_viewer(self, websocket: "WebSocket") -> None:
+        from starlette.websockets import WebSocketDisconnect
+
+        viewer = _Viewer()
+        self._viewers.add(viewer)
+        client = f"ws {websocket.client.host if websocket.client else '?'}"
+        log.info("browser connected (%s), %d viewing", client, len(self._viewers))
+        sender = asyncio.create_task(self._send_loop(websocket, viewer))
+        try:
+            while True:
+                text = await websocket.receive_text()
+                ack: dict[str, Any] = {"type": "ack", "id": None, "ok": False, "error": ""}
+                try:
+                    message = json.loads(text)
+                    ack["id"] = message.get("id")
+                    target = parse_command(message)
+                    ack["sent"] = target.value
+                    await self.command(target, client)
+                    ack["ok"] = True
+                except (ValueError, AttributeError) as exc:
+                    ack["error"] = str(exc)
+                except Exception as exc:  # the Zenoh put failed: the operator must know
+                    log.exception("command from %s failed", client)
+                    ack["error"] = f"not sent: {exc}"
+                viewer.acks.append(ack)
+                viewer.wake.set()
+        except WebSocketDisconnect:
+            pass
+        finally:
+            # Nothing is sent to the cart when a browser goes: losing the console moves nothing.
+            self._viewers.discard(viewer)
+            sender.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await sender
+            log.info("browser disconnected (%s), %d viewing", client, len(self._viewers))
+
+    async def _send_loop(self, websocket: "WebSocket", viewer: _Viewer) -> None:
+        while True:
+            await viewer.wake.wait()
+            viewer.wake.clear()
+            while viewer.acks:
+                await websocket.send_text(json.dumps(viewer.acks.popleft()))
+            if viewer.status_due:
+                viewer.status_due = False
+                await websocket.send_text(json.dumps(self.snapshot()))
+            if viewer.frame_due:
+                viewer.frame_due = False
+                frame = self.watch.latest_frame()
+                if frame is not None and (frame[0], frame[2]) != viewer.sent_frame:
+                    viewer.sent_frame = (frame[0], frame[2])
+                    await websocket.send_bytes(frame_message(frame[0], frame[1]))
+
+    def close(self) -> None:
+        self.watch.close()
+        self.link.close()
+        self._control_thread.shutdown(wait=True)
+        self._stage_thread.shutdown(wait=True)
+
+
+def _bind(host: str, port: int) -> socket.socket:
+    """The listening socket, bound here so that a taken port is a clear error, not uvicorn's exit."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ConsoleStartError(
+            f"cannot serve the console on {host}:{port}: {exc.strerror} (is the port taken?)"
+        ) from exc
+    return sock
+
+
+def _stop_on_signals(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set ``stop`` (uvicorn re-raises the signal after its graceful shutdown: this
+    handler makes that a no-op, so the Zenoh session is always closed)."""
+    if threading.current_thread() is not threading.main_thread():
+        return
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda _signum, _frame: stop.set())
+
+
+def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) -> None:
+    """Serve until SIGINT/SIGTERM (or ``stop`` is set). Raises ``ConsoleStartError``."""
+    import uvicorn
+
+    from services.zenoh_session import ZenohConnectError, open_session
+
+    stop = stop if stop is not None else threading.Event()
+    _stop_on_signals(stop)
+    sock = _bind(settings.host, settings.port)
+    try:
+        session = open_session(ZenohConfig(mode="client", connect=list(settings.connect)))
+    except ZenohConnectError as exc:
+        sock.close()
+        raise ConsoleStartError(str(exc)) from exc
+    console = Console(settings, session)
+    try:
+        config = uvicorn.Config(
+            console.app(),
+            log_level="warning",
+            access_log=False,
+            # JPEG does not compress; deflating it only costs both ends CPU.
+            ws_per_message_deflate=False,
+            timeout_graceful_shutdown=2,
+        )
+        server = uvicorn.Server(config)
+
+        def watch_stop() -> None:
+            stop.wait()
+            server.should_exit = True
+
+        threading.Thread(target=watch_stop, name="console-stop", daemon=True).start()
+        log.info(
+            "console for cart %s on http://%s:%d (Zenoh %s)",
+            settings.cart_id,
+            settings.host,
+            settings.port,
+            ", ".join(settings.connect),
+        )
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+        console.close()
+        session.close()
+
+
+def settings_from(
+    cart_id: str | None,
+    host: str,
+    port: int,
+    connect: list[str] | None,
+    cart_config: Path | None,
+    state_timeout_s: float,
+    allowed_hosts: list[str] | None = None,
+) -> ConsoleSettings:
+    """Settings from the command line; limits and deadline from the cart's own config file if given.
+    Raises ``ConfigError``."""
+    if state_timeout_s <= 0:
+        raise ConfigError(f"--state-timeout must be positive, not {state_timeout_s}")
+    edge = load(cart_config, EdgeConfig) if cart_config is not None else None
+    return ConsoleSettings(
+        cart_id=cart_id or (edge.cart_id if edge else "cart-1"),
+        host=host,
+        port=port,
+        allowed_hosts=list(allowed_hosts or []),
+        connect=list(connect or ["tcp/127.0.0.1:7447"]),
+        state_timeout_s=state_timeout_s,
+        limits=edge.kinematics if edge else KinematicsConfig(),
+        decision_deadline_s=edge.decision_deadline_s if edge else None,
+        limits_source=str(cart_config) if cart_config else "defaults (pass --cart-config for this cart's)",
+    )
+
+
+def console(
+    cart_id: Annotated[
+        str | None,
+        typer.Option("--cart-id", help="The cart to watch and command (default: the cart config's, or cart-1)."),
+    ] = None,
+    port: Annotated[int, typer.Option("--port", help="HTTP port of the console page.")] = 8090,
+    host: Annotated[
+        str, typer.Option("--host", help="Address to serve on (the console has no login: keep it local).")
+    ] = ("127.0.0.1"),
+    connect: Annotated[
+        list[str] | None, typer.Option("--connect", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447.")
+    ] = None,
+    cart_config: Annotated[
+        Path | None, typer.Option("--cart-config", help="The cart's TOML (joint limits, deadline, cart id).")
+    ] = None,
+    state_timeout: Annotated[
+        float, typer.Option("--state-timeout", help="Seconds without EdgeState before the page shows EDGE LOST.")
+    ] = 1.0,
+    allowed_host: Annotated[
+        list[str] | None,
+        typer.Option("--allowed-host", help="Another host name the page is opened by (e.g. the cart's name)."),
+    ] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
+) -> None:
+    """Serve the operator's web console for one cart: live view with overlays, stage and control, estop."""
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+    )
+    logging.getLogger("zenoh").setLevel(logging.WARNING)
+    try:
+        settings = settings_from(cart_id, host, port, connect, cart_config, state_timeout, allowed_host)
+        run_console(settings)
+    except (ConfigError, ConsoleStartError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+
+
+def _main() -> None:
+    # `python -m services.console` works before (and besides) the `bilivla console` registration.
+    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    app.command()(console)
+    app()
+
+
+if __name__ == "__main__":
+    _main()

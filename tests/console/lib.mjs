@@ -1,0 +1,81 @@
+// Shared by the console's browser scripts: Debian's Chromium through playwright-core (no browser
+// download: executablePath), console-error collection, and a line protocol with the Python side.
+//   stdout: one JSON object per line ({"event": …}); stdin: one word per line from Python.
+import { createRequire } from "node:module";
+import path from "node:path";
+import readline from "node:readline";
+import { fileURLToPath } from "node:url";
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const repo = path.resolve(here, "..", "..");
+const require = createRequire(import.meta.url);
+
+export function playwright() {
+  const where = process.env.BILIVLA_PLAYWRIGHT_CORE || path.join(repo, ".browser", "node_modules", "playwright-core");
+  return require(where);
+}
+
+// Flags this closed network needs (see the machine notes): no background connections, no QUIC.
+export const CHROMIUM_ARGS = [
+  "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+  "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage",
+];
+
+export async function launch() {
+  const { chromium } = playwright();
+  return chromium.launch({
+    executablePath: process.env.BILIVLA_CHROMIUM || "/usr/bin/chromium",
+    headless: true,
+    args: CHROMIUM_ARGS,
+  });
+}
+
+export function say(event, fields = {}) {
+  process.stdout.write(JSON.stringify({ event, ...fields }) + "\n");
+}
+
+const lines = readline.createInterface({ input: process.stdin });
+const queued = [];
+const waiters = [];
+lines.on("line", (line) => {
+  const w = waiters.shift();
+  if (w) w(line.trim()); else queued.push(line.trim());
+});
+
+/** Tell Python we are at `name` and wait for its answer line. */
+export function ask(name, fields = {}) {
+  say("wait", { name, ...fields });
+  return new Promise((resolve) => {
+    const line = queued.shift();
+    if (line !== undefined) resolve(line); else waiters.push(resolve);
+  });
+}
+
+export function done(code) {
+  lines.close();
+  process.exit(code);
+}
+
+/** Console errors and page errors of `page`; `allow(text)` marks expected ones (kept apart). */
+export function watchErrors(page) {
+  const errors = [];
+  const expected = [];
+  let allow = () => false;
+  const add = (text) => (allow(text) ? expected : errors).push(text);
+  page.on("console", (msg) => { if (msg.type() === "error") add(`console: ${msg.text()}`); });
+  page.on("pageerror", (err) => add(`pageerror: ${err.message}`));
+  page.on("requestfailed", (req) => add(`requestfailed: ${req.url()} ${req.failure()?.errorText}`));
+  return { errors, expected, setAllow: (fn) => { allow = fn; } };
+}
+
+/** Wait until `fn(window.__bilivla)` is true in the page. */
+export async function until(page, fn, what, timeout = 10_000, arg = null) {
+  try {
+    await page.waitForFunction(fn, arg, { timeout, polling: 10 });
+  } catch (err) {
+    const snap = await page.evaluate(() => JSON.stringify(window.__bilivla && window.__bilivla.status && {
+      edge: window.__bilivla.status.edge, state: window.__bilivla.status.state,
+    })).catch(() => "?");
+    throw new Error(`timed out after ${timeout} ms waiting for ${what} (page status: ${snap})`);
+  }
+}

@@ -311,7 +311,7 @@ class QwenVLBackend(Backend):
             logits_to_keep=1,  # only the last position's logits: the rest would be vocab × prompt length
         )
         stats.forward_passes = 1
-        cache, logits = out.past_key_values, out.logits[:, -1, :]
+        cache, logits = out.cache, out.logits[:, -1, :]
         decode_started = time.perf_counter()  # the logits are read: the first free token can be chosen
         stats.prefill_s = decode_started - prefill_started
         start = self.grammar.advance(self.grammar.start, self.grammar.forced_text(self.grammar.start))
@@ -337,7 +337,7 @@ class QwenVLBackend(Backend):
                 cache=cache,
             )
             stats.forward_passes += 1
-            cache = out.past_key_values
+            cache = out.cache
             last = torch.tensor([max(len(c), 1) - 1 for c in chunks], device=self.device)
             logits = out.logits[torch.arange(len(rows), device=self.device), last]
         stats.decode_s = time.perf_counter() - decode_started

@@ -104,6 +104,7 @@ class Backend(ABC):
 BACKENDS: dict[str, str] = {
     "reference": "model_server.backends.reference:ReferenceBackend",
     "qwen-vl": "model_server.backends.qwen_vl:QwenVLBackend",
+    "il-cnn": "model_server.backends.il_cnn:ILCNNBackend",
 }
 
 

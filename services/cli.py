@@ -266,11 +266,15 @@ def control(
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
 
 
-from services.console import console as _console_command  # noqa: E402 - the CLI's commands, in order
+from evaluation.data_cli import data_app  # noqa: E402 - the CLI's commands, in order
+from evaluation.report import eval_command  # noqa: E402
+from services.console import console as _console_command  # noqa: E402
 from services.status_cli import status as _status_command  # noqa: E402
 
 app.command("console")(_console_command)
 app.command("status")(_status_command)
+app.command("eval")(eval_command)
+app.add_typer(data_app, name="data")
 
 
 @app.command()

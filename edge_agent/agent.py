@@ -75,6 +75,10 @@ class EdgeAgent:
         self.motors = motors
         self.supervisor = supervisor
         self.subscribers: list[EdgeSubscriber] = list(subscribers or [])
+        # Flight recorder hook: every wire message the edge builds or receives (Observation as sent,
+        # EdgeState, StageCommand, Control) is handed to these, never mutated afterwards. They must
+        # return at once (the recorder only enqueues); an exception is logged, never raised.
+        self.message_listeners: list[Callable[[Message], None]] = []
         self.wall_detector = (
             wall_detector
             if wall_detector is not None
@@ -153,8 +157,11 @@ class EdgeAgent:
     ) -> Command | None:
         """Supervisor decides and the drives receive, under one lock."""
         with self._act_lock:
+            before = self.supervisor.state.mode
             command = self.supervisor.handle(event)
             sent = time.monotonic()
+            if self.supervisor.state.mode is Mode.AUTONOMOUS and before is not Mode.AUTONOMOUS:
+                self._enable_drives()  # after an estop the drives are still quick-stopped
             if command is not None:
                 self._execute(command)
             state = self.supervisor.state
@@ -169,6 +176,17 @@ class EdgeAgent:
             self._notify(step)
         self._publish_state()
         return command
+
+    def _enable_drives(self) -> None:
+        """Bring quick-stopped drives back to OPERATION ENABLED (holding where they are) when the
+        operator enables autonomy again after an estop and a reset; a refusal latches a drive fault."""
+        if self.motors.enabled:
+            return
+        try:
+            self.motors.enable()
+        except MotorError as exc:
+            log.error("drives could not be enabled: %s", exc)
+            threading.Thread(target=self._act, args=(DriveFault(str(exc)), "drive"), daemon=True).start()
 
     def _execute(self, command: Command) -> None:
         try:
@@ -196,6 +214,8 @@ class EdgeAgent:
 
     def _on_stage(self, sample: zenoh.Sample) -> None:
         message = _parse(pb.StageCommand, sample)
+        if message is not None:
+            self._tell(message)  # recorded even if ignored below
         stage = PB_TO_STAGE.get(message.stage) if message is not None else None
         if message is None or stage is None:
             log.warning("ignored a StageCommand that does not parse or names no known stage")
@@ -206,6 +226,8 @@ class EdgeAgent:
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         message = _parse(pb.Control, sample)
+        if message is not None:
+            self._tell(message)  # recorded even if ignored below
         command = PB_TO_CONTROL.get(message.command) if message is not None else None
         if message is None or command is None:
             log.warning("ignored a Control message that does not parse or names no known command")
@@ -263,6 +285,7 @@ class EdgeAgent:
             self._camera_pub.put(jpeg, attachment=str(seq).encode())
         assert self._client is not None
         result = self._client.request(observation)
+        self._tell(observation)  # as sent (request() sets deadline_s); not touched after this
         self.steps += 1
         if result.decision is not None:
             d = result.decision
@@ -301,8 +324,20 @@ class EdgeAgent:
         )
 
     def _publish_state(self) -> None:
+        if self._state_pub is None and not self.message_listeners:
+            return
+        state = self.edge_state()
+        self._tell(state)
         if self._state_pub is not None:
-            self._state_pub.put(self.edge_state().SerializeToString())
+            self._state_pub.put(state.SerializeToString())
+
+    def _tell(self, message: Message) -> None:
+        """Hand a wire message to the message listeners (the flight recorder)."""
+        for listener in self.message_listeners:
+            try:
+                listener(message)
+            except Exception:
+                log.exception("message listener %r failed", listener)
 
 
 def _parse(message_type: type[M], sample: zenoh.Sample) -> M | None:

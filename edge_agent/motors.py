@@ -207,6 +207,11 @@ class MotorBus(ABC):
 
     @property
     @abstractmethod
+    def enabled(self) -> bool:
+        """The drives were enabled and have not been quick-stopped or disabled since."""
+
+    @property
+    @abstractmethod
     def faults(self) -> tuple[DriveFaultError, ...]:
         """Drive faults reported since the last ``enable()`` and not yet reset."""
 
@@ -800,6 +805,10 @@ class CanopenMotorBus(MotorBus):
         self._require_open()
         if not self._connected:
             raise MotorError("the motor bus is not connected: call connect() first")
+
+    @property
+    def enabled(self) -> bool:
+        return self._enabled
 
     def _require_enabled(self) -> None:
         self._require_connected()

@@ -269,12 +269,14 @@ def control(
 from evaluation.data_cli import data_app  # noqa: E402 - the CLI's commands, in order
 from evaluation.report import eval_command  # noqa: E402
 from services.console import console as _console_command  # noqa: E402
+from services.record_cli import record_app  # noqa: E402
 from services.status_cli import status as _status_command  # noqa: E402
 
 app.command("console")(_console_command)
 app.command("status")(_status_command)
 app.command("eval")(eval_command)
 app.add_typer(data_app, name="data")
+app.add_typer(record_app, name="record")
 
 
 @app.command()

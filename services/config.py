@@ -141,6 +141,46 @@ class WallDetectorConfig:
 
 
 @dataclass
+class RecorderConfig:
+    """The flight recorder (``edge_agent.recorder``): every step to MCAP, off the control thread."""
+
+    # Record every step to MCAP files (a real cart should never turn this off).
+    enabled: bool = True
+    # Folder of the recordings, created if missing (a cart's config points it at its data disk).
+    directory: str = "artifacts/recordings"
+    # Start a new file once the current one holds this many bytes.
+    rotate_bytes: int = 256 * 1024 * 1024
+    # Start a new file after this many seconds.
+    rotate_s: float = 900.0
+    # A chunk is closed once it holds this many bytes (MCAP chunk_size) …
+    chunk_size: int = 1024 * 1024
+    # … and at the latest this many seconds after its first message: at most this much is lost when the
+    # edge is killed (kill -9, not power loss: no fsync). At most 1 s, the promise of the issue.
+    flush_period_s: float = 0.5
+    # Below this much free space on the recordings' file system, recording stops with an alarm (log
+    # error, metric bilivla_edge_recorder_alarm); it resumes in a new file once 1.5 × this much (and at
+    # least 64 MiB more) is free again.
+    min_free_bytes: int = 512 * 1024 * 1024
+    # Records waiting for the writer; when full the oldest is dropped and counted (never blocks the loop).
+    queue_size: int = 2048
+    # Chunk compression: zstd, lz4 or none.
+    compression: str = "zstd"
+
+    def validate(self) -> None:
+        _positive(self, "rotate_bytes", "rotate_s", "chunk_size", "flush_period_s", "queue_size")
+        if self.flush_period_s > 1.0:
+            raise ConfigError(
+                f"recorder.flush_period_s must be at most 1 s (what a kill -9 may lose), not {self.flush_period_s}"
+            )
+        if self.min_free_bytes < 0:
+            raise ConfigError(f"recorder.min_free_bytes must not be negative, not {self.min_free_bytes}")
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise ConfigError(f"recorder.compression must be zstd, lz4 or none, not {self.compression!r}")
+        if not self.directory:
+            raise ConfigError("recorder.directory must name a folder")
+
+
+@dataclass
 class EdgeConfig:
     cart_id: str = "cart-1"
     # Inference pool the cart queries: bilivla/infer/<pool>.
@@ -162,9 +202,11 @@ class EdgeConfig:
     kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     wall_detector: WallDetectorConfig = field(default_factory=WallDetectorConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
 
     def validate(self) -> None:
         self.zenoh.validate()
+        self.recorder.validate()
         _positive(self, "step_hz", "decision_deadline_s")
         if self.decision_deadline_s >= 1.0 / self.step_hz:
             raise ConfigError(
@@ -220,11 +262,13 @@ class ServerConfig:
         _positive(self, "max_batch_size", "max_queue", "warm_up_decisions", "cart_state_stale_s")
         if self.version and not self.registry:
             raise ConfigError(f"version = {self.version!r} needs registry = the registry directory")
-        if self.backend == "qwen-vl" and not self.model and not self.version:
-            raise ConfigError("backend 'qwen-vl' needs model = the checkpoint directory (--model DIR)")
+        if self.backend in ("qwen-vl", "il-cnn") and not self.model and not self.version:
+            raise ConfigError(f"backend {self.backend!r} needs model = the model directory (--model DIR)")
 
     def backend_options(self) -> dict[str, object]:
         """Constructor arguments of the chosen backend."""
+        if self.backend == "il-cnn":
+            return {"model_dir": self.model, "device": self.device or None}
         if self.backend != "qwen-vl":
             return {}
         return {

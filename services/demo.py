@@ -168,6 +168,8 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
                 str(deadline),
                 "--metrics-port",
                 "0",
+                "--set",
+                f"recorder.directory={options.out / 'recordings'}",  # the flight recorder's MCAP files
                 *SIM_CAN_ARGS,
                 *options.edge_args,
             ],

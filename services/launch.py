@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 from prometheus_client import CollectorRegistry
@@ -28,6 +28,9 @@ from services.config import EdgeConfig
 from services.metrics import MODE_VALUES, EdgeMetrics, serve_metrics
 from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
 from services.zenoh_session import ZenohConnectError, open_session
+
+if TYPE_CHECKING:
+    from edge_agent.recorder import FlightRecorder
 
 log = logging.getLogger(__name__)
 
@@ -123,6 +126,38 @@ def build_edge(
     return EdgeProcess(agent, registry, closers, sim_cart, sim_camera)
 
 
+def start_recorder(process: EdgeProcess, config: EdgeConfig) -> FlightRecorder:
+    """Start the flight recorder (``edge_agent.recorder``) and subscribe it to the process's agent.
+    Raises ``EdgeStartError`` when its packages are missing."""
+    try:
+        from edge_agent.recorder import FlightRecorder
+    except ImportError as exc:
+        raise EdgeStartError(
+            f"the flight recorder needs {exc.name}: install bilivla-deploy[edge] (or set recorder.enabled = false "
+            "to run unrecorded)"
+        ) from exc
+
+    run_info = {
+        "pool": config.pool,
+        "step_hz": str(config.step_hz),
+        "decision_deadline_s": str(config.decision_deadline_s),
+        "accept_models": ",".join(config.accept_models),
+        "camera": config.camera.source,
+        "can": config.can.interface,
+    }
+    recorder = FlightRecorder(
+        config.recorder,
+        config.cart_id,
+        process.registry,
+        run_info=run_info,
+        jpeg_quality=config.jpeg_quality,
+        capture_log=True,
+    )
+    recorder.start()
+    recorder.attach(process.agent)
+    return recorder
+
+
 def run_edge(config: EdgeConfig, stop: threading.Event, sim_seed: int | None = None) -> None:
     """Run the edge until ``stop`` is set. Raises ``EdgeStartError`` naming what failed."""
     try:
@@ -133,6 +168,8 @@ def run_edge(config: EdgeConfig, stop: threading.Event, sim_seed: int | None = N
     http = None
     try:
         process = build_edge(config, session, sim_seed)
+        if config.recorder.enabled:  # the flight recorder: attached before the first step, closed after the agent
+            process.closers.append(start_recorder(process, config).close)
         try:
             process.agent.start()
         except (MotorError, CameraError) as exc:

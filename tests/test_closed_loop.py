@@ -187,3 +187,30 @@ def test_drive_emcy_quick_stops_and_latches(router_port: int, edge: SimEdge, zse
         assert "quick_stop" in kinds
     finally:
         server.close()
+
+
+def test_after_estop_and_reset_enable_moves_the_cart_again(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
+    """Estop quick-stops the drives; reset and enable must bring them back to OPERATION ENABLED (not
+    latch "the drives are not enabled" on the first move)."""
+    server = ScriptedServer(
+        zsession(), lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_FORWARD).SerializeToString())]
+    )
+    try:
+        edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+        edge.wait(lambda: len(edge.model_steps()) >= 2, 10, "two model steps")
+        edge.control("estop")
+        edge.wait(lambda: edge.mode == "estop", 5, "estop")
+        edge.wait(lambda: not edge.agent.motors.enabled, 5, "the quick stop")
+        edge.control("reset")
+        edge.wait(lambda: edge.mode == "idle", 5, "idle after the reset")
+        assert not edge.agent.motors.enabled  # a reset alone moves nothing and enables nothing
+        steps = len(edge.model_steps())
+        since = time.monotonic()
+        edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
+        edge.wait(lambda: len(edge.model_steps()) >= steps + 3, 10, "three model steps after enable")
+        assert edge.mode == "autonomous", edge.agent.supervisor.state.fault
+        assert edge.agent.motors.enabled
+        assert roller_targets(edge.cart, since), "no set-point reached the drives after enable"
+    finally:
+        server.close()

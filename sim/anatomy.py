@@ -176,7 +176,7 @@ class Anatomy:
         if sigma <= 0.0:
             return self.orifice + sigma * self.approach, self.approach, self.approach_right, self.approach_down
         angle = self.duct_curvature * sigma
-        axis = _unit(np.cross(self.approach, self.duct_turn))
+        axis = _unit(_cross(self.approach, self.duct_turn))
         position = arc_point(self.orifice, self.approach, self.duct_turn, self.duct_curvature, sigma)
         forward = arc_tangent(self.approach, self.duct_turn, self.duct_curvature, sigma)
         return position, forward, _rotate(self.approach_right, axis, angle), _rotate(self.approach_down, axis, angle)
@@ -223,7 +223,7 @@ class Anatomy:
         length = scope.bending_section_mm
         sideways, along = (1.0 - math.cos(angle)) / angle, math.sin(angle) / angle - 1.0  # arc of the section
         position = base + length * (sideways * toward + along * forward)
-        axis = _unit(np.cross(forward, toward))
+        axis = _unit(_cross(forward, toward))
         rotation = np.column_stack([_rotate(v, axis, angle) for v in (right, down, forward)])
         return Pose(position, rotation, depth)
 
@@ -310,7 +310,15 @@ def _unit(v: Vec) -> Vec:
 def _rotate(v: Vec, axis: Vec, angle: float) -> Vec:
     """Rodrigues' rotation of ``v`` about the unit ``axis``."""
     c, s = math.cos(angle), math.sin(angle)
-    return v * c + np.cross(axis, v) * s + axis * float(axis @ v) * (1.0 - c)
+    return v * c + _cross(axis, v) * s + axis * float(axis @ v) * (1.0 - c)
+
+
+def _cross(a: Vec, b: Vec) -> Vec:
+    """``np.cross`` of two 3-vectors: the same products and differences (bit for bit), without the
+    general function's overhead, which dominated the pose (it runs a few times per pose)."""
+    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -14,7 +14,9 @@ on contiguous rows than on fancy-indexed (3, n) blocks, and this runs for 77k ra
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from sim.anatomy import Anatomy, Region
@@ -35,21 +37,27 @@ class Kind(enum.IntEnum):
     TISSUE = 6  # the camera itself is in tissue
 
 
+@dataclass(slots=True)
 class Hits:
     """Per-ray record: distance from the camera, kind, unit normal, texture coordinates (mm)."""
 
-    def __init__(self, n: int) -> None:
-        self.t = np.zeros(n, F32)
-        self.kind = np.zeros(n, np.uint8)
-        self.nx, self.ny, self.nz = np.zeros(n, F32), np.zeros(n, F32), np.zeros(n, F32)
-        self.u, self.v = np.zeros(n, F32), np.zeros(n, F32)
-        self.through_orifice = np.zeros(n, bool)
+    t: np.ndarray
+    kind: np.ndarray  # uint8 Kind
+    nx: np.ndarray
+    ny: np.ndarray
+    nz: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    through_orifice: np.ndarray
 
     def put(self, index: np.ndarray, other: Hits, offset: np.ndarray) -> None:
         """Write ``other`` (one entry per ``index``) into this record, distances plus ``offset``."""
         self.t[index] = other.t + offset
         for name in ("kind", "nx", "ny", "nz", "u", "v"):
             getattr(self, name)[index] = getattr(other, name)
+
+
+_OFF_WALL = 255  # segment index of a ray that hits no duct wall (a cv2.LUT index, hence uint8)
 
 
 class RayCaster:
@@ -62,6 +70,11 @@ class RayCaster:
         # Miter planes halve the angle between neighbours, so neighbouring cross-sections coincide.
         self.ahead = np.stack([_unit(self.axes[k] + self.axes[min(k + 1, count - 1)]) for k in range(count)])
         self.behind = np.stack([_unit(self.axes[k] + self.axes[max(k - 1, 0)]) for k in range(count)])
+        # Miter plane j passes through vertex j: segment k lies between planes k (behind) and k + 1
+        # (ahead). A segment's plane ahead is its successor's plane behind (the same sum of axes).
+        self._planes = [
+            (_floats(v[j]), _floats(self.behind[j] if j < count else self.ahead[-1])) for j in range(count + 1)
+        ]
         # Angle reference per segment, parallel-transported so that the texture runs on across joints.
         side = [_unit(np.cross(self.axes[0], a.approach_down))]
         for axis in self.axes[1:]:
@@ -72,6 +85,15 @@ class RayCaster:
         self.around = 32.0 / (2 * np.pi)  # texture mm per radian: one 32 mm texture period around
         # Around the duodenum the texture seam must fall on a whole number of periods.
         self.duodenum_v = round(2 * np.pi * a.duodenum_radius / 32.0) * 32.0 / (2 * np.pi)
+        # Per segment, what a wall hit is computed from, as 256-entry tables (cv2.LUT by segment):
+        # axis, first vertex, the two angle references (3 rows each) and the arc coordinate.
+        per_segment = np.concatenate([self.axes.T, v[:-1].T, self.side.T, self.side2.T, self.sigma[None]])
+        self._segment_tables = np.zeros((len(per_segment), 256), F32)
+        self._segment_tables[:, :count] = per_segment
+        self._segment_kind = np.full(256, Kind.DUCT_END, np.uint8)
+        self._segment_kind[:count] = Kind.DUCT
+        # The calculus: world → unit-sphere frame.
+        self._stone_frame = (a.calculus_rotation.T / a.calculus_axes[:, None]).astype(F32)
 
     def cast(
         self, origin: np.ndarray, d: tuple[np.ndarray, np.ndarray, np.ndarray], region: Region, segment: int
@@ -91,7 +113,6 @@ class RayCaster:
 
     def _duodenum(self, o: np.ndarray, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray) -> Hits:
         a = self.anatomy
-        hits = Hits(dx.size)
         ox, oy, oz = _floats(o)
         pcx, pcy, pcz = _floats(a.papilla_centre)
         tx, ty, tz = _floats(a.orifice)
@@ -106,19 +127,23 @@ class RayCaster:
         b = cx * dx + cy * dy + cz * dz
         disc = b * b - (cx * cx + cy * cy + cz * cz - a.papilla_radius**2)
         t_cap = -b - np.sqrt(np.maximum(disc, 0.0))
-        cap = (disc > 0.0) & (t_cap > 0.0) & (t_cap < t_wall)
-        t = np.where(cap, t_cap, t_wall)
-        hits.t = t
-        hits.kind = np.where(cap, Kind.PAPILLA, np.where(t_wall >= self.far, Kind.NOTHING, Kind.DUODENUM)).astype(
-            np.uint8
-        )
+        idx = np.flatnonzero((disc > 0.0) & (t_cap > 0.0) & (t_cap < t_wall))
+        t = t_wall.copy()
+        t[idx] = t_cap[idx]
         px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
         inv_r = F32(1.0 / a.duodenum_radius)
-        hits.ny, hits.nz = -py * inv_r, -pz * inv_r  # toward the axis; nx stays 0
-        hits.u = px
-        hits.v = np.arctan2(py, pz) * F32(self.duodenum_v)  # the seam is behind the camera
-        idx = np.flatnonzero(cap)
+        hits = Hits(
+            t,
+            (t_wall < self.far).view(np.uint8),  # Kind.DUODENUM (1) within the light's reach, else NOTHING (0)
+            np.zeros(t.size, F32),  # toward the axis: no x component
+            -py * inv_r,
+            -pz * inv_r,
+            px,
+            np.arctan2(py, pz) * F32(self.duodenum_v),  # the seam is behind the camera
+            np.zeros(t.size, bool),
+        )
         if idx.size:
+            hits.kind[idx] = Kind.PAPILLA
             qx, qy, qz = px[idx], py[idx], pz[idx]
             inv_p = F32(1.0 / a.papilla_radius)
             hits.nx[idx] = (qx - pcx) * inv_p
@@ -136,13 +161,14 @@ class RayCaster:
         self, ox: Scalar, oy: Scalar, oz: Scalar, dx: np.ndarray, dy: np.ndarray, dz: np.ndarray, start: int
     ) -> Hits:
         """Rays from inside the duct, starting in segment ``start``; origins shared or per ray."""
-        out = Hits(dx.size)
-        out.t[:] = np.inf
-        out.kind[:] = Kind.DUCT_END
-        back = self._walk((ox, oy, oz), (dx, dy, dz), start, np.arange(dx.size), +1, out)
+        o, d = (ox, oy, oz), (dx, dy, dz)
+        segment = np.full(dx.size, _OFF_WALL, np.uint8)  # whose wall each ray hits …
+        t = np.full(dx.size, np.inf, F32)  # … and how far away
+        back = self._walk(o, d, start, np.arange(dx.size), +1, segment, t)
         if back.size and start > 0:  # only rays bent far back leave their first segment backward
-            self._walk((ox, oy, oz), (dx, dy, dz), start - 1, back, -1, out)
-        self._stone((ox, oy, oz), (dx, dy, dz), out)
+            self._walk(o, d, start - 1, back, -1, segment, t)
+        out = self._walls(o, d, segment, t)
+        self._stone(o, d, out)
         out.t[~np.isfinite(out.t)] = 200.0
         return out
 
@@ -153,17 +179,21 @@ class RayCaster:
         k: int,
         active: np.ndarray,
         direction: int,
-        out: Hits,
+        segment: np.ndarray,
+        t: np.ndarray,
     ) -> np.ndarray:
-        """Follow ``active`` rays segment by segment in ``direction``; returns the rays that left the
-        first segment the other way."""
-        reverse = np.zeros(0, np.int64)
+        """Follow ``active`` rays segment by segment in ``direction``, noting in ``segment`` and ``t``
+        where each meets the wall; returns the rays that left the first segment the other way."""
+        reverse = np.zeros(0, np.intp)
         first = True
         r2 = self.anatomy.duct_radius**2
+        # The rays still travelling, as compact rows that shrink with every segment.
+        if active.size == d[0].size:  # all of them, in order
+            (dx, dy, dz), (ox, oy, oz) = d, o
+        else:
+            (dx, dy, dz), (ox, oy, oz) = _subset(d, o, active)
+        entered: _Plane | None = None  # the plane the rays came through, from the previous segment
         while active.size and 0 <= k < len(self.axes):
-            full = active.size == d[0].size
-            dx, dy, dz = d if full else (d[0][active], d[1][active], d[2][active])
-            ox, oy, oz = o if full else (_take(o[0], active), _take(o[1], active), _take(o[2], active))
             ax, ay, az = _floats(self.axes[k])
             vx, vy, vz = self.vertices_at(k)
             wx, wy, wz = ox - vx, oy - vy, oz - vz
@@ -174,59 +204,76 @@ class RayCaster:
             qb = wx * dx + wy * dy + wz * dz
             qc = wx * wx + wy * wy + wz * wz - r2
             t_wall = (np.sqrt(np.maximum(qb * qb - qa * qc, 0.0)) - qb) / qa
-            t_ahead = _plane_exit((ox, oy, oz), (dx, dy, dz), self.vertices_at(k + 1), self.ahead[k], +1)
-            t_behind = _plane_exit((ox, oy, oz), (dx, dy, dz), (vx, vy, vz), self.behind[k], -1)
+            # The rays came in through one miter plane and may leave through the other.
+            near, far = (k, k + 1) if direction > 0 else (k + 1, k)
+            entry = entered if entered is not None else self._plane((ox, oy, oz), (dx, dy, dz), near)
+            toward = self._plane((ox, oy, oz), (dx, dy, dz), far)
+            behind, ahead = (entry, toward) if direction > 0 else (toward, entry)
+            t_ahead, t_behind = ahead.exit(+1), behind.exit(-1)
             on_wall = (t_wall <= t_ahead) & (t_wall <= t_behind)
-            hit = np.flatnonzero(on_wall)
-            if hit.size:
-                self._wall_hit(
-                    k,
-                    active[hit],
-                    t_wall[hit],
-                    (dx[hit], dy[hit], dz[hit]),
-                    (_take(ox, hit), _take(oy, hit), _take(oz, hit)),
-                    out,
-                )
+            hit = active[on_wall]
+            segment[hit] = k
+            t[hit] = t_wall[on_wall]
             onward = t_ahead < t_behind if direction > 0 else t_behind <= t_ahead
             moving = ~on_wall & onward
             if first:
                 reverse = active[~on_wall & ~onward]
                 first = False
             active = active[moving]
+            if active.size:
+                (dx, dy, dz), (ox, oy, oz) = _subset((dx, dy, dz), (ox, oy, oz), moving)
+                entered = toward.subset(moving)
             k += direction
         return reverse
+
+    def _plane(self, o: tuple[Scalar, Scalar, Scalar], d: tuple[np.ndarray, np.ndarray, np.ndarray], j: int) -> _Plane:
+        (px, py, pz), (nx, ny, nz) = self._planes[j]
+        return _Plane(
+            d[0] * nx + d[1] * ny + d[2] * nz,
+            (px - o[0]) * nx + (py - o[1]) * ny + (pz - o[2]) * nz,
+        )
 
     def vertices_at(self, k: int) -> tuple[float, float, float]:
         return _floats(self.anatomy.duct_vertices[k])
 
-    def _wall_hit(
+    def _walls(
         self,
-        k: int,
-        index: np.ndarray,
-        t: np.ndarray,
-        d: tuple[np.ndarray, np.ndarray, np.ndarray],
         o: tuple[Scalar, Scalar, Scalar],
-        out: Hits,
-    ) -> None:
-        ax, ay, az = _floats(self.axes[k])
-        vx, vy, vz = self.vertices_at(k)
-        rx, ry, rz = o[0] + t * d[0] - vx, o[1] + t * d[1] - vy, o[2] + t * d[2] - vz
+        d: tuple[np.ndarray, np.ndarray, np.ndarray],
+        segment: np.ndarray,
+        t: np.ndarray,
+    ) -> Hits:
+        """Hits of the rays on the walls found by ``_walk``: ray i on segment ``segment[i]``'s wall at
+        ``t[i]``; rays off the wall (``_OFF_WALL``) have left the modelled duct (DUCT_END).
+
+        All rays at once, each with its segment's constants gathered by cv2.LUT: the same float32
+        arithmetic per ray as segment by segment, without a gather and a scatter per segment."""
+        wall = segment != _OFF_WALL
+        tw = np.where(wall, t, F32(0.0))  # keeps the arithmetic finite off the wall
+        ax, ay, az, vx, vy, vz, s1x, s1y, s1z, s2x, s2y, s2z, sigma = (
+            cv2.LUT(segment, table) for table in self._segment_tables
+        )
+        rx, ry, rz = o[0] + tw * d[0] - vx, o[1] + tw * d[1] - vy, o[2] + tw * d[2] - vz
         along = rx * ax + ry * ay + rz * az
         rx, ry, rz = rx - along * ax, ry - along * ay, rz - along * az
         inv_r = -1.0 / self.anatomy.duct_radius
-        s1, s2 = _floats(self.side[k]), _floats(self.side2[k])
-        out.t[index] = t
-        out.kind[index] = Kind.DUCT
-        out.nx[index], out.ny[index], out.nz[index] = rx * inv_r, ry * inv_r, rz * inv_r
-        out.u[index] = float(self.sigma[k]) + along
-        angle = np.arctan2(rx * s2[0] + ry * s2[1] + rz * s2[2], rx * s1[0] + ry * s1[1] + rz * s1[2])
-        out.v[index] = angle * F32(self.around) + 61.0
+        angle = np.arctan2(rx * s2x + ry * s2y + rz * s2z, rx * s1x + ry * s1y + rz * s1z)
+        zero = F32(0.0)
+        return Hits(
+            t,
+            cv2.LUT(segment, self._segment_kind),
+            np.where(wall, rx * inv_r, zero),
+            np.where(wall, ry * inv_r, zero),
+            np.where(wall, rz * inv_r, zero),
+            np.where(wall, sigma + along, zero),
+            np.where(wall, angle * F32(self.around) + 61.0, zero),
+            np.zeros(t.size, bool),
+        )
 
     def _stone(self, o: tuple[Scalar, Scalar, Scalar], d: tuple[np.ndarray, np.ndarray, np.ndarray], out: Hits) -> None:
         """Intersect the calculus (an ellipsoid) and keep it where it is nearer than the wall."""
-        a = self.anatomy
-        m = (a.calculus_rotation.T / a.calculus_axes[:, None]).astype(F32)  # world → unit-sphere frame
-        c = _floats(a.calculus_centre)
+        m = self._stone_frame
+        c = _floats(self.anatomy.calculus_centre)
         w = (o[0] - c[0], o[1] - c[1], o[2] - c[2])
         ol = [m[i, 0] * w[0] + m[i, 1] * w[1] + m[i, 2] * w[2] for i in range(3)]
         dl = [m[i, 0] * d[0] + m[i, 1] * d[1] + m[i, 2] * d[2] for i in range(3)]
@@ -254,19 +301,27 @@ class RayCaster:
         out.v[hit] = np.where(big_x, pl[2], np.where(big_y, pl[0], pl[1])) * 4.0 + 57.0
 
 
-def _plane_exit(
-    o: tuple[Scalar, Scalar, Scalar],
-    d: tuple[np.ndarray, np.ndarray, np.ndarray],
-    point: tuple[float, float, float],
-    normal: np.ndarray,
-    sign: int,
-) -> np.ndarray:
-    """Distance to the plane through ``point`` for rays crossing it along ``sign × normal``; else inf."""
-    nx, ny, nz = (float(c) for c in normal)
-    dn = d[0] * nx + d[1] * ny + d[2] * nz
-    gap = (point[0] - o[0]) * nx + (point[1] - o[1]) * ny + (point[2] - o[2]) * nz
-    crossing = dn * sign > 1e-6
-    return np.where(crossing, gap / np.where(crossing, dn, F32(1.0)), F32(np.inf)).astype(F32)
+@dataclass(frozen=True, slots=True)
+class _Plane:
+    """A miter plane as the rays see it: ``dn`` = direction · normal, ``gap`` = (point − origin) · normal."""
+
+    dn: np.ndarray
+    gap: Scalar  # shared (float) or per ray, like the origin
+
+    def exit(self, sign: int) -> np.ndarray:
+        """Distance to the plane for rays crossing it along ``sign × normal``; else inf."""
+        crossing = self.dn * sign > 1e-6
+        return np.divide(self.gap, self.dn, out=np.full(self.dn.shape, np.inf, F32), where=crossing)
+
+    def subset(self, select: np.ndarray) -> _Plane:
+        return _Plane(self.dn[select], _take(self.gap, select))
+
+
+def _subset(
+    d: tuple[np.ndarray, np.ndarray, np.ndarray], o: tuple[Scalar, Scalar, Scalar], select: np.ndarray
+) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], tuple[Scalar, Scalar, Scalar]]:
+    """The rays ``select`` (indices or a mask) picks: directions, and origins where per ray."""
+    return (d[0][select], d[1][select], d[2][select]), (_take(o[0], select), _take(o[1], select), _take(o[2], select))
 
 
 def _take(c: Scalar, index: np.ndarray) -> Scalar:

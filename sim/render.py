@@ -15,6 +15,7 @@ as on a real scope, which keeps the pixel detectors' colour tests meaningful fro
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -81,7 +82,13 @@ _TEXTURE = 512  # texels: a 32 mm period
 
 
 class Renderer:
-    """Renders one ``Anatomy``; construction builds its textures and ray table (~50 ms)."""
+    """Renders one ``Anatomy``; construction builds its texture, ray table and lookup tables (~0.2 s).
+
+    Per frame everything runs on float32 rows of one entry per pixel. What does not change between
+    frames is built here: the rays and the LED profile (camera intrinsics), the texture, and the
+    per-``Kind`` material tables as 256-entry lookup tables, which ``cv2.LUT`` gathers by the
+    pixels' ``Kind`` an order of magnitude faster than NumPy's fancy indexing.
+    """
 
     def __init__(self, anatomy: Anatomy, scope: ScopeConfig, config: RenderConfig = RenderConfig()) -> None:
         self.anatomy, self.scope, self.config = anatomy, scope, config
@@ -95,8 +102,19 @@ class Renderer:
         self._profile = (np.cos(angle).reshape(-1) ** anatomy.light_falloff * anatomy.light_power).astype(F32)
         self._pixel_mm = F32(1.0 / focal)  # tissue per pixel per mm of distance
         self._texture = _make_texture(np.random.default_rng(anatomy.texture_seed))
-        self._lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0 + 0.5).astype(np.uint8)
-        self._albedo = [(_ALBEDO[:, c] * anatomy.colour_jitter[c]).astype(F32) for c in range(3)]
+        lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0 + 0.5).astype(np.uint8)
+        self._lut = lut  # linear [0, 1] in 4096 steps → display uint8 (2.2 gamma)
+        self._value_lut = lut.astype(F32) * F32(1.0 / 255.0)  # … → display brightness in [0, 1]
+        albedo = [(_ALBEDO[:, c] * anatomy.colour_jitter[c]).astype(F32) for c in range(3)]
+        self._albedo = [_per_kind(column) for column in albedo]
+        self._brightest = _per_kind(np.maximum(np.maximum(albedo[0], albedo[1]), albedo[2]))
+        self._lit = _per_kind([float(k is not Kind.NOTHING) for k in Kind])
+        self._vessels, self._mottle = _per_kind(_VESSELS), _per_kind(_MOTTLE)
+        self._bump, self._specular, self._folds = _per_kind(_BUMP), _per_kind(_SPECULAR), _per_kind(_FOLDS)
+        # Red-out colour per channel: brown for the stone, red for the rest.
+        self._glow = [_per_kind([_STONE_OUT[c] if k is Kind.CALCULUS else _RED_OUT[c] for k in Kind]) for c in range(3)]
+        # Pink channel lining: the papilla's albedo over the duct's, per channel.
+        self._channel_ratio = [float(albedo[c][Kind.PAPILLA] / albedo[c][Kind.DUCT]) for c in range(3)]
         self._caster = RayCaster(anatomy, config.far_mm)
         blotches = cv2.resize(
             np.random.default_rng(anatomy.texture_seed + 1).random((6, 8)).astype(F32),
@@ -134,51 +152,42 @@ class Renderer:
         mottle, vessel, hu, hv = self._sample(hits.u, hits.v)
         # Fine detail fades where a pixel covers more tissue than the detail is wide (no aliasing).
         footprint = t * self._pixel_mm
-        detail = np.clip(1.6 - footprint * 5.0, 0.0, 1.0)
-        # Circular folds: a ridge profile along the duodenum's axis, coming and going around it.
-        folds = _FOLDS[kind] * np.clip(2.0 - footprint * 3.0, 0.0, 1.0)
-        folds *= 0.5 + 0.5 * np.sin(hits.v * 0.23 + 1.7 * np.sin(hits.u * 0.09))
-        phase = F32(2.0 * np.pi / a.fold_spacing) * hits.u + 0.9 * np.sin(hits.v * 0.11) + 0.5 * mottle
+        detail = _clip01(1.6 - footprint * 5.0)
         dx, dy, dz = d
         nx, ny, nz = hits.nx, hits.ny, hits.nz
-        n_dot_v0 = np.clip(-(nx * dx + ny * dy + nz * dz), 0.0, 1.0)
+        n_dot_v0 = _clip01(-(nx * dx + ny * dy + nz * dz))
         # Bumps fade at grazing angles, where they would only speckle the silhouette.
-        bump = _BUMP[kind] * detail * np.minimum(n_dot_v0 * 4.0, 1.0)
-        hu = hu * bump + folds * (0.75 * np.cos(phase))
-        hv = hv * bump
-        occlusion = 1.0 - folds * 0.12 * (1.0 - np.sin(phase))
+        bump = cv2.LUT(kind, self._bump) * detail * np.minimum(n_dot_v0 * 4.0, 1.0)
+        hu *= bump
+        hv *= bump
+        occlusion: np.ndarray | float = 1.0
+        if np.any(kind == Kind.DUODENUM):  # elsewhere the folds are zero and change nothing
+            # Circular folds: a ridge profile along the duodenum's axis, coming and going around it.
+            folds = cv2.LUT(kind, self._folds) * _clip01(2.0 - footprint * 3.0)
+            folds *= 0.5 + 0.5 * np.sin(hits.v * 0.23 + 1.7 * np.sin(hits.u * 0.09))
+            phase = F32(2.0 * np.pi / a.fold_spacing) * hits.u + 0.9 * np.sin(hits.v * 0.11) + 0.5 * mottle
+            hu += folds * (0.75 * np.cos(phase))
+            occlusion = 1.0 - folds * 0.12 * (1.0 - np.sin(phase))
         # Bump mapping in a tangent frame: tangent = the tube's axis (x for the duodenum and the
         # papilla, the duct's local axis, the stone's first axis) made orthogonal to the normal.
-        ref = np.array(
-            [
-                [1.0, 0, 0],
-                [1.0, 0, 0],
-                [1.0, 0, 0],
-                duct_axis,
-                [1.0, 0, 0],
-                self.anatomy.calculus_rotation[:, 0],
-                [1.0, 0, 0],
-            ],
-            F32,
-        )
-        rx, ry, rz = ref[kind, 0], ref[kind, 1], ref[kind, 2]
+        rx, ry, rz = self._tangent_reference(kind, duct_axis)
         rn = rx * nx + ry * ny + rz * nz
         tx, ty, tz = rx - rn * nx, ry - rn * ny, rz - rn * nz
         bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
         mx, my, mz = nx - hu * tx - hv * bx, ny - hu * ty - hv * by, nz - hu * tz - hv * bz
-        n_dot_v = np.clip(-(mx * dx + my * dy + mz * dz) / np.sqrt(mx * mx + my * my + mz * mz + 1e-12), 0.0, 1.0)
-        lit = kind != Kind.NOTHING
-        irradiance = np.where(lit, self._profile / (t * t + 1.0), F32(0.0))
+        n_dot_v = _clip01(-(mx * dx + my * dy + mz * dz) / np.sqrt(mx * mx + my * my + mz * mz + 1e-12))
+        irradiance = self._profile / (t * t + 1.0)
+        irradiance *= cv2.LUT(kind, self._lit)  # a ray into nothing is unlit
         diffuse = irradiance * n_dot_v
-        base = [table[kind] for table in self._albedo]
-        level = float(np.percentile((diffuse * base[0])[::7], 97.0))
+        base = [cv2.LUT(kind, table) for table in self._albedo]
+        level = _percentile((diffuse * base[0])[::7], 97.0)
         # Auto exposure, bounded so that a view into nothing stays dark instead of amplifying noise.
         exposure = F32(min(cfg.exposure_target / max(level, 1e-6), 4000.0))
         shade = (1.0 - np.exp(-exposure * diffuse)) * occlusion
         tone0 = 1.0 - np.exp(-exposure * irradiance * n_dot_v0)
-        value = self._lut[(np.maximum(np.maximum(base[0], base[1]), base[2]) * tone0 * 4095.0).astype(np.int32)]
-        texture = (1.0 + _MOTTLE[kind] * mottle) * shade
-        vessels = _VESSELS[kind] * vessel * detail
+        value = self._value_lut.take((cv2.LUT(kind, self._brightest) * tone0 * 4095.0).astype(np.intp))
+        texture = (1.0 + cv2.LUT(kind, self._mottle) * mottle) * shade
+        vessels = cv2.LUT(kind, self._vessels) * vessel * detail
         albedo = [base[c] * texture * (1.0 - vessels * _VESSEL_TINT[c]) for c in range(3)]
         cap = np.flatnonzero(kind == Kind.PAPILLA)
         if cap.size:
@@ -188,30 +197,43 @@ class Renderer:
         if channel.size:
             pink = 1.0 - _smoothstep(2.0, 6.0, hits.u[channel])
             for c in range(3):
-                ratio = float(self._albedo[c][Kind.PAPILLA] / self._albedo[c][Kind.DUCT])
-                albedo[c][channel] *= 1.0 + pink * (ratio - 1.0)
+                albedo[c][channel] *= 1.0 + pink * (self._channel_ratio[c] - 1.0)
         n2 = n_dot_v * n_dot_v
         n8 = (n2 * n2) * (n2 * n2)
         n32 = (n8 * n8) * (n8 * n8)  # (n·v)^32: Blinn with the light at the eye (half vector = view)
-        wet = np.clip(0.35 + 1.4 * mottle, 0.0, 1.0)
-        specular = (0.9 * a.specular * exposure) * _SPECULAR[kind] * wet * n32 * irradiance
+        wet = _clip01(0.35 + 1.4 * mottle)
+        specular = (0.9 * a.specular * exposure) * cv2.LUT(kind, self._specular) * wet * n32 * irradiance
         linear = [albedo[c] + specular for c in range(3)]
         # Near field: tissue on the lens glows red (light through it; brown for the stone).
-        if float(t.min()) < cfg.red_out_far_mm:
-            red = _smoothstep(cfg.red_out_far_mm, cfg.red_out_near_mm, t)
-            stone = kind == Kind.CALCULUS
-            glow = 0.8 + 0.2 * mottle
+        near = np.flatnonzero(t < cfg.red_out_far_mm)
+        if near.size:
+            red = _smoothstep(cfg.red_out_far_mm, cfg.red_out_near_mm, t[near])
+            glow = 0.8 + 0.2 * mottle[near]
+            kind_near = kind[near]
             for c in range(3):
-                linear[c] += red * (np.where(stone, F32(_STONE_OUT[c]), F32(_RED_OUT[c])) * glow - linear[c])
+                lin = linear[c][near]
+                linear[c][near] = lin + red * (cv2.LUT(kind_near, self._glow[c]) * glow - lin)
         shape = (cfg.height, cfg.width)
-        image = cv2.merge(
-            [self._lut[(np.clip(linear[c], 0.0, 1.0) * 4095.0).astype(np.int32)].reshape(shape) for c in (2, 1, 0)]
-        )  # BGR
+        image = cv2.merge([self._display(linear[c]).reshape(shape) for c in (2, 1, 0)])  # BGR
         if float(t.min()) < cfg.focus_near_mm:
             blur = _smoothstep(cfg.focus_near_mm, 1.5, t).reshape(shape)
             image = cv2.blendLinear(cv2.GaussianBlur(image, (0, 0), sigmaX=2.5), image, blur, 1.0 - blur)
         image = cv2.resize(image, (cfg.out_width, cfg.out_height), interpolation=cv2.INTER_LINEAR)
-        return image, value.astype(F32) * F32(1.0 / 255.0)
+        return image, value
+
+    def _tangent_reference(self, kind: np.ndarray, duct_axis: np.ndarray) -> list[np.ndarray]:
+        """Per pixel, the direction its tangent frame starts from: x, the duct's axis or the stone's."""
+        ref = np.zeros((3, 256), F32)
+        ref[0, : len(Kind)] = 1.0
+        ref[:, Kind.DUCT] = duct_axis
+        ref[:, Kind.CALCULUS] = self.anatomy.calculus_rotation[:, 0]
+        return [cv2.LUT(kind, row) for row in ref]
+
+    def _display(self, linear: np.ndarray) -> np.ndarray:
+        """Linear colour (one channel) → display uint8: clipped, quantised to 4096 steps, gamma."""
+        index = np.clip(linear, 0.0, 1.0)
+        index *= 4095.0
+        return self._lut.take(index.astype(np.intp))
 
     def _papilla(
         self,
@@ -257,10 +279,42 @@ class Renderer:
     def _sample(self, u: np.ndarray, v: np.ndarray) -> list[np.ndarray]:
         """Bilinear lookup of the 4-channel texture at surface coordinates (mm): 4 arrays."""
         cfg = self.config
-        mx = np.mod(u * F32(_TEXELS_PER_MM), F32(_TEXTURE)).reshape(cfg.height, cfg.width)
-        my = np.mod(v * F32(_TEXELS_PER_MM), F32(_TEXTURE)).reshape(cfg.height, cfg.width)
+        mx = _wrap(u * F32(_TEXELS_PER_MM), _TEXTURE).reshape(cfg.height, cfg.width)
+        my = _wrap(v * F32(_TEXELS_PER_MM), _TEXTURE).reshape(cfg.height, cfg.width)
         out = cv2.remap(self._texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        return [c.reshape(-1) for c in cv2.split(out)]
+        # Channel copies: contiguous rows for what follows (faster than cv2.split here).
+        return [out[..., c].reshape(-1).copy() for c in range(4)]
+
+
+def _per_kind(values: np.ndarray | list[float]) -> np.ndarray:
+    """A 256-entry float32 table indexed by ``Kind``, for ``cv2.LUT(kind, table)``."""
+    table = np.zeros(256, F32)
+    table[: len(values)] = values
+    return table
+
+
+def _clip01(x: np.ndarray) -> np.ndarray:
+    """``np.clip(x, 0, 1)`` in place, for a temporary ``x``."""
+    return np.clip(x, 0.0, 1.0, out=x)
+
+
+def _wrap(x: np.ndarray, period: int) -> np.ndarray:
+    """``np.mod(x, period)`` for float32 ``x``, bit-identical (each step is exact) and many times faster."""
+    return x - np.floor(x * F32(1.0 / period)) * F32(period)
+
+
+def _percentile(x: np.ndarray, q: float) -> float:
+    """``float(np.percentile(x, q))`` (linear method) for a 1-D float32 ``x`` without NaN, by partial
+    sort of just the two neighbours: bit-identical (NumPy's own interpolation), several times faster."""
+    fraction, alpha, beta = q / 100, 1.0, 1.0  # NumPy's virtual index for its linear method
+    position = x.size * fraction + (alpha + fraction * (1 - alpha - beta)) - 1
+    below = math.floor(position)
+    if below >= x.size - 1:
+        return float(x.max())
+    low, high = np.partition(x, (below, below + 1))[below : below + 2]
+    gamma = position - below
+    step = high - low
+    return float(high - step * (1 - gamma) if gamma >= 0.5 else low + step * gamma)
 
 
 def _smoothstep(edge0: float, edge1: float, x: np.ndarray) -> np.ndarray:

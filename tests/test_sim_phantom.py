@@ -256,7 +256,12 @@ def test_observe_benchmark_reports_every_stage() -> None:
 
     result = measure(frames=3)
     assert set(result["stages"]) == {s.value for s in Stage}
-    assert all(0 < row["median_ms"] <= row["p90_ms"] for row in result["stages"].values())
+    assert result["threads"]["opencv"] == 1, "measured on one core: one OpenCV thread"
+    for row in result["stages"].values():
+        assert 0 < row["median_ms"] <= row["p90_ms"]
+        assert row["fps_median"] >= row["fps_p90"] > 0
+        assert row["cpu_fps_median"] > 0
+    assert result["target_met"] == (min(row["fps_median"] for row in result["stages"].values()) >= result["target_fps"])
 
 
 def test_sim_camera_renders_only_when_the_drives_move() -> None:

@@ -202,12 +202,12 @@ def edge(
 def _cart_link(connect: list[str] | None, cart_id: str) -> Iterator[CartLink]:
     """A link to a live cart over a client session; exits with a clear error when there is none."""
     from services.operator import CartLink
-    from services.zenoh_session import ZenohConnectError, open_session
+    from services.zenoh_session import ZenohConnectError, open_session, operator_config
 
     endpoints = list(connect or ["tcp/127.0.0.1:7447"])
     try:
-        session = open_session(cfg.ZenohConfig(mode="client", connect=endpoints))
-    except ZenohConnectError as exc:
+        session = open_session(operator_config(endpoints))
+    except (ZenohConnectError, cfg.ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
     try:
@@ -266,17 +266,22 @@ def control(
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
 
 
-from evaluation.data_cli import data_app  # noqa: E402 - the CLI's commands, in order
-from evaluation.report import eval_command  # noqa: E402
-from services.console import console as _console_command  # noqa: E402
+from services.console import console as _console_command  # noqa: E402 - the CLI's commands, in order
 from services.record_cli import record_app  # noqa: E402
 from services.status_cli import status as _status_command  # noqa: E402
 
 app.command("console")(_console_command)
 app.command("status")(_status_command)
-app.command("eval")(eval_command)
-app.add_typer(data_app, name="data")
 app.add_typer(record_app, name="record")
+try:  # the edge and server images ship without evaluation/ (and its matplotlib, datasets)
+    from evaluation.data_cli import data_app
+    from evaluation.report import eval_command
+except ModuleNotFoundError as exc:
+    if exc.name != "evaluation":
+        raise
+else:
+    app.command("eval")(eval_command)
+    app.add_typer(data_app, name="data")
 
 
 @app.command()
@@ -405,12 +410,12 @@ def _model_op(op: Any, server: str, connect: list[str] | None, timeout: float, *
 
     from model_server.admin import send_command
     from protos import pb
-    from services.zenoh_session import ZenohConnectError, open_session
+    from services.zenoh_session import ZenohConnectError, open_session, operator_config
 
     command = pb.ModelCommand(op=op, requested_by=f"{getpass.getuser()}@{socket.gethostname()}", **fields)
     try:
-        session = open_session(cfg.ZenohConfig(mode="client", connect=list(connect or ["tcp/127.0.0.1:7447"])))
-    except ZenohConnectError as exc:
+        session = open_session(operator_config(connect))
+    except (ZenohConnectError, cfg.ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
     try:

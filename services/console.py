@@ -47,7 +47,7 @@ from urllib.parse import urlparse
 
 import typer
 
-from services.config import ConfigError, EdgeConfig, KinematicsConfig, ZenohConfig, load
+from services.config import ConfigError, EdgeConfig, KinematicsConfig, load
 from services.domain import ControlCommand, Stage
 
 if TYPE_CHECKING:
@@ -336,14 +336,14 @@ def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) 
     """Serve until SIGINT/SIGTERM (or ``stop`` is set). Raises ``ConsoleStartError``."""
     import uvicorn
 
-    from services.zenoh_session import ZenohConnectError, open_session
+    from services.zenoh_session import ZenohConnectError, open_session, operator_config
 
     stop = stop if stop is not None else threading.Event()
     _stop_on_signals(stop)
     sock = _bind(settings.host, settings.port)
     try:
-        session = open_session(ZenohConfig(mode="client", connect=list(settings.connect)))
-    except ZenohConnectError as exc:
+        session = open_session(operator_config(list(settings.connect)))
+    except (ZenohConnectError, ValueError) as exc:  # ValueError: ConfigError of the TLS environment
         sock.close()
         raise ConsoleStartError(str(exc)) from exc
     console = Console(settings, session)

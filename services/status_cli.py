@@ -130,8 +130,8 @@ def status(
     from rich.live import Live
 
     from services.cart_watch import CartWatch
-    from services.config import ConfigError, EdgeConfig, KinematicsConfig, ZenohConfig, load
-    from services.zenoh_session import ZenohConnectError, open_session
+    from services.config import ConfigError, EdgeConfig, KinematicsConfig, load
+    from services.zenoh_session import ZenohConnectError, open_session, operator_config
 
     try:
         edge = load(cart_config, EdgeConfig) if cart_config is not None else None
@@ -139,8 +139,8 @@ def status(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     try:
-        session = open_session(ZenohConfig(mode="client", connect=list(connect or ["tcp/127.0.0.1:7447"])))
-    except ZenohConnectError as exc:
+        session = open_session(operator_config(connect))
+    except (ZenohConnectError, ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
     try:

@@ -48,6 +48,9 @@ class SimEdge:
             # See services.demo.SIM_CAN_ARGS: drives and master share this loaded process.
             "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
+            # The phantom renders in 25-45 ms on one loaded core and shares it with the drives, the
+            # router and the test runner: a 200 ms frame-age limit latched "camera stale" in CI.
+            "camera.max_frame_age_s": 0.5,
         }
         settings.update(overrides)
         self.config = load(None, EdgeConfig, settings)

@@ -219,3 +219,31 @@ def test_an_operator_cannot_pose_as_a_model_server(router: tuple[int, Client], c
         replies = [r.ok.payload.to_bytes() for r in client("edge-cart-1").get(pool, timeout=1.0) if r.ok is not None]
         queryable.undeclare()
         assert replies == ([] if who.startswith("operator") else [b"a forged decision"]), who
+
+
+def test_operator_tools_speak_mtls_with_their_identity(
+    router: tuple[int, Client], server: ModelServer, certs: Path
+) -> None:
+    """`bilivla model list` against the mTLS router: BILIVLA_TLS_DIR / BILIVLA_TLS_IDENTITY pick the
+    certificate; an admin is answered, an operator is not, and half a setting is a clear error."""
+    import subprocess
+    import sys
+
+    port, _ = router
+    command = [sys.executable, "-m", "services.cli", "model", "list", "--server", "gpu-1", "--timeout", "3"]
+    command += ["--connect", f"tls/127.0.0.1:{port}"]
+
+    def run(**env: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            command, cwd=ROOT, capture_output=True, text=True, timeout=60, env={"PATH": "/usr/bin:/bin", **env}
+        )
+
+    admin = run(BILIVLA_TLS_DIR=str(certs), BILIVLA_TLS_IDENTITY="admin-ops")
+    assert admin.returncode == 0, admin.stderr
+    assert "reference-detector/1" in admin.stdout
+    operator = run(BILIVLA_TLS_DIR=str(certs), BILIVLA_TLS_IDENTITY="operator-cli")
+    assert operator.returncode == 1 and "no model server 'gpu-1' answered" in operator.stderr
+    half = run(BILIVLA_TLS_DIR=str(certs))
+    assert half.returncode == 1 and "set both BILIVLA_TLS_DIR and BILIVLA_TLS_IDENTITY" in half.stderr
+    plain = run()  # no certificate: the mTLS router refuses the session
+    assert plain.returncode == 1 and "cannot open a Zenoh client session" in plain.stderr

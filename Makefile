@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
 
-.PHONY: setup demo test test-slow lint bench proto clean
+.PHONY: setup demo test test-slow lint bench proto clean images images-check
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,14 @@ test: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy protos services edge_agent model_server sim bench evaluation training
+	$(VENV)/bin/hadolint deploy/edge.Dockerfile deploy/server.Dockerfile
+
+## Container images: lint both Dockerfiles, resolve their deps, build the edge image and run its entry point.
+images: setup
+	$(PY) scripts/build-images
+
+images-check: setup
+	$(PY) scripts/build-images --check-only
 
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
 bench: setup

@@ -43,6 +43,7 @@ bench: setup
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
 	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json
+	$(PY) -m bench.train_learning --out artifacts/bench/train_learning.json
 	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).

@@ -282,6 +282,15 @@ except ModuleNotFoundError as exc:
 else:
     app.command("eval")(eval_command)
     app.add_typer(data_app, name="data")
+try:  # training needs the evaluation package too; the images ship neither
+    from training.cli import train_app_vla
+    from training.il import train_app
+except ModuleNotFoundError as exc:
+    if exc.name not in ("training", "evaluation"):
+        raise
+else:
+    train_app.registered_commands.extend(train_app_vla.registered_commands)  # bilivla train il | sft | grpo
+    app.add_typer(train_app, name="train")
 
 
 @app.command()

@@ -136,6 +136,13 @@ class QwenVLBackend(Backend):
             self.load_adapter(str(self._initial_adapter), "default")
         self.load_s = time.perf_counter() - started
 
+    @property
+    def module(self) -> Any:
+        """The loaded torch module (peft mutates it in place); training adds its LoRA here."""
+        if self._model is None:
+            raise BackendError("the model is not loaded: call load() first")
+        return self._model
+
     def unload(self) -> None:
         import gc
 

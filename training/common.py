@@ -32,7 +32,7 @@ from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -41,6 +41,7 @@ from evaluation.metrics import as_decision, evaluate_backend, iou
 from model_server.backends.base import BackendRequest
 from model_server.backends.qwen_vl import QwenVLBackend
 from model_server.decision_schema import format_decision
+from model_server.prompt import PROMPT_VERSION
 from model_server.registry import Manifest, pack
 from services.config import ConfigError, load
 from services.domain import Action, Box, Stage
@@ -526,6 +527,67 @@ def write_json(path: Path, value: Any) -> None:
     path.write_text(json.dumps(_finite(value), indent=2, default=str) + "\n", encoding="utf-8")
 
 
+class StageResult:
+    """What a finished stage reports (mixed into each stage's result dataclass, which holds the fields)."""
+
+    out_dir: Path
+    adapter_dir: Path
+    steps: int
+    train_frames: int
+    seconds: float
+    optimizer: str
+    validation: dict[str, Any]
+    version: str
+    digest: str
+
+    def summary(self) -> dict[str, Any]:
+        out = {k: v for k, v in asdict(cast(Any, self)).items() if k != "validation"}
+        return {**out, "out_dir": str(self.out_dir), "adapter_dir": str(self.adapter_dir), **headline(self.validation)}
+
+
+def finish_stage(
+    stage: str,
+    backend: QwenVLBackend,
+    model: torch.nn.Module,
+    result: StageResult,
+    *,
+    model_dir: Path,
+    dataset_dir: Path,
+    recipe: TrainRecipe,
+    metrics: MetricsLog,
+    started: float,
+    pack_to: PackTarget | None,
+    notes: str,
+    initial_adapter: Path | None = None,
+) -> None:
+    """The end both stages share, after the adapter is saved: validation split scored as served, the
+    final metrics line, ``training.json`` provenance beside the adapter, the registry pack (when asked)
+    and ``<stage>_result.json``."""
+    result.validation = evaluate_split(backend, model, dataset_dir, VALIDATION_SPLIT)
+    result.seconds = round(time.perf_counter() - started, 3)
+    figures = headline(result.validation)
+    metrics.write("final", result.steps, {**figures, "seconds": result.seconds})
+    log.info("validation (%d frames): mIoU %.4f, PR %.4f", result.validation["frames"], figures["miou"], figures["pr"])
+    provenance = {
+        "stage": stage,
+        "base": str(model_dir.resolve()),
+        **({"initial_adapter": str(initial_adapter.resolve())} if initial_adapter is not None else {}),
+        "dataset": str(dataset_dir.resolve()),
+        "prompt_version": PROMPT_VERSION,
+        "recipe": recipe.as_dict(),
+        "optimizer": result.optimizer,
+        "steps": result.steps,
+        "train_frames": result.train_frames,
+        "validation": figures,
+        "seconds": result.seconds,
+    }
+    write_json(result.adapter_dir / "training.json", provenance)
+    if pack_to is not None:
+        manifest = pack_adapter(result.adapter_dir, model_dir, pack_to, stage, result.validation, notes)
+        result.version, result.digest = manifest.ref, manifest.digest
+    write_json(result.out_dir / f"{stage}_result.json", {**result.summary(), "validation_scores": result.validation})
+
+
 __all__ = [
     "END_OF_TURN",
     "IGNORE_INDEX",
@@ -541,10 +603,12 @@ __all__ = [
     "Reward",
     "RuntimeSettings",
     "SFTSettings",
+    "StageResult",
     "TrainRecipe",
     "decision_reward",
     "encode_prompt",
     "evaluate_split",
+    "finish_stage",
     "headline",
     "load_policy",
     "load_recipe",

@@ -41,13 +41,12 @@ import logging
 import random
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from model_server.prompt import PROMPT_VERSION
 from training.common import (
     END_OF_TURN,
     TRAIN_SPLIT,
@@ -57,20 +56,20 @@ from training.common import (
     GRPOSettings,
     MetricsLog,
     PackTarget,
+    StageResult,
     TrainRecipe,
     decision_reward,
     encode_prompt,
     evaluate_split,
     evaluating,
+    finish_stage,
     forced_prefix,
     headline,
     is_vision_parameter,
     load_policy,
     load_rows,
-    pack_adapter,
     policy_module,
     resolve_optimizer,
-    write_json,
 )
 
 log = logging.getLogger("bilivla.train.grpo")
@@ -94,7 +93,7 @@ class Group:
 
 
 @dataclass
-class GRPOResult:
+class GRPOResult(StageResult):
     out_dir: Path
     adapter_dir: Path
     steps: int
@@ -108,10 +107,6 @@ class GRPOResult:
     validation: dict[str, Any] = field(default_factory=dict)
     version: str = ""
     digest: str = ""
-
-    def summary(self) -> dict[str, Any]:
-        out = {k: v for k, v in asdict(self).items() if k != "validation"}
-        return {**out, "out_dir": str(self.out_dir), "adapter_dir": str(self.adapter_dir), **headline(self.validation)}
 
 
 class _Policy:
@@ -350,33 +345,24 @@ def train_grpo(
         result.steps = step
     progress.close()
     policy.model.save_pretrained(str(result.adapter_dir), selected_adapters=[POLICY])
-    result.validation = evaluate_split(backend, policy.model, dataset_dir, VALIDATION_SPLIT)
-    result.seconds = round(time.perf_counter() - started, 3)
-    figures = headline(result.validation)
-    metrics.write("final", result.steps, {**figures, "seconds": result.seconds})
-    log.info("validation (%d frames): mIoU %.4f, PR %.4f", result.validation["frames"], figures["miou"], figures["pr"])
-    provenance = {
-        "stage": STAGE,
-        "base": str(model_dir.resolve()),
-        "initial_adapter": str(adapter_dir.resolve()),
-        "dataset": str(dataset_dir.resolve()),
-        "prompt_version": PROMPT_VERSION,
-        "recipe": recipe.as_dict(),
-        "optimizer": optimizer_name,
-        "steps": result.steps,
-        "train_frames": len(rows),
-        "validation": figures,
-        "seconds": result.seconds,
-    }
-    write_json(result.adapter_dir / "training.json", provenance)
-    if pack_to is not None:
-        notes = (
-            f"Stage II GRPO (K={settings.num_generations}, beta={settings.beta}, vision frozen) from "
-            f"{adapter_dir}, {result.steps} steps on {len(rows)} frames of {dataset_dir.name}"
-        )
-        manifest = pack_adapter(result.adapter_dir, model_dir, pack_to, STAGE, result.validation, notes)
-        result.version, result.digest = manifest.ref, manifest.digest
-    write_json(out / "grpo_result.json", {**result.summary(), "validation_scores": result.validation})
+    notes = (
+        f"Stage II GRPO (K={settings.num_generations}, beta={settings.beta}, vision frozen) from "
+        f"{adapter_dir}, {result.steps} steps on {len(rows)} frames of {dataset_dir.name}"
+    )
+    finish_stage(
+        STAGE,
+        backend,
+        policy.model,
+        result,
+        model_dir=model_dir,
+        dataset_dir=dataset_dir,
+        recipe=recipe,
+        metrics=metrics,
+        started=started,
+        pack_to=pack_to,
+        notes=notes,
+        initial_adapter=adapter_dir,
+    )
     return result
 
 

@@ -26,31 +26,30 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from model_server.prompt import PROMPT_VERSION
 from training.common import (
     VALIDATION_SPLIT,
     DecisionCollator,
     FrozenVision,
     MetricsLog,
     PackTarget,
+    StageResult,
     TrainRecipe,
     count_parameters,
     evaluate_split,
+    finish_stage,
     headline,
     is_vision_parameter,
     load_policy,
     load_rows,
     lora_config,
-    pack_adapter,
     policy_module,
     resolve_optimizer,
-    write_json,
 )
 
 log = logging.getLogger("bilivla.train.sft")
@@ -59,7 +58,7 @@ STAGE = "sft"
 
 
 @dataclass
-class SFTResult:
+class SFTResult(StageResult):
     out_dir: Path
     adapter_dir: Path
     steps: int
@@ -72,10 +71,6 @@ class SFTResult:
     validation: dict[str, Any] = field(default_factory=dict)  # evaluate_backend on the whole split
     version: str = ""  # registry ref "name/version", when packed
     digest: str = ""
-
-    def summary(self) -> dict[str, Any]:
-        out = {k: v for k, v in asdict(self).items() if k != "validation"}
-        return {**out, "out_dir": str(self.out_dir), "adapter_dir": str(self.adapter_dir), **headline(self.validation)}
 
 
 def _callbacks(
@@ -176,32 +171,23 @@ def train_sft(
     trainer.train()
     result.steps = int(trainer.state.global_step)
     model.save_pretrained(str(result.adapter_dir))
-    result.validation = evaluate_split(backend, model, dataset_dir, VALIDATION_SPLIT)
-    result.seconds = round(time.perf_counter() - started, 3)
-    figures = headline(result.validation)
-    metrics.write("final", result.steps, {**figures, "seconds": result.seconds})
-    log.info("validation (%d frames): mIoU %.4f, PR %.4f", result.validation["frames"], figures["miou"], figures["pr"])
-    provenance = {
-        "stage": STAGE,
-        "base": str(model_dir.resolve()),
-        "dataset": str(dataset_dir.resolve()),
-        "prompt_version": PROMPT_VERSION,
-        "recipe": recipe.as_dict(),
-        "optimizer": optimizer,
-        "steps": result.steps,
-        "train_frames": len(train_rows),
-        "validation": figures,
-        "seconds": result.seconds,
-    }
-    write_json(result.adapter_dir / "training.json", provenance)
-    if pack_to is not None:
-        notes = (
-            f"Stage I SFT (LoRA r={recipe.lora.rank}, vision {'LoRA' if settings.train_vision else 'frozen'}), "
-            f"{result.steps} steps on {len(train_rows)} frames of {dataset_dir.name}"
-        )
-        manifest = pack_adapter(result.adapter_dir, model_dir, pack_to, STAGE, result.validation, notes)
-        result.version, result.digest = manifest.ref, manifest.digest
-    write_json(out / "sft_result.json", {**result.summary(), "validation_scores": result.validation})
+    notes = (
+        f"Stage I SFT (LoRA r={recipe.lora.rank}, vision {'LoRA' if settings.train_vision else 'frozen'}), "
+        f"{result.steps} steps on {len(train_rows)} frames of {dataset_dir.name}"
+    )
+    finish_stage(
+        STAGE,
+        backend,
+        model,
+        result,
+        model_dir=model_dir,
+        dataset_dir=dataset_dir,
+        recipe=recipe,
+        metrics=metrics,
+        started=started,
+        pack_to=pack_to,
+        notes=notes,
+    )
     return result
 
 

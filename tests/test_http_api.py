@@ -9,33 +9,18 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
-from prometheus_client import CollectorRegistry
 
-from model_server.backends.reference import ReferenceBackend
 from model_server.decision_schema import ParsedDecision, parse_decision
-from model_server.engine import Engine
-from model_server.http_api import create_app
-from model_server.server import HttpServer
 from services.codec import encode_jpeg
-from services.metrics import ServerMetrics
-from services.processes import free_port
+from tests.http_harness import reference_http_server
 
 pytestmark = pytest.mark.timeout(60)
 
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    registry = CollectorRegistry()
-    engine = Engine(ReferenceBackend(), "gpu-http", ServerMetrics(registry))
-    engine.start()
-    port = free_port()
-    http = HttpServer(create_app(engine, registry), "127.0.0.1", port)
-    http.start()
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        http.stop()
-        engine.stop()
+    with reference_http_server("gpu-http") as url:
+        yield url
 
 
 def _frame_b64() -> str:

@@ -43,10 +43,9 @@ from model_server.backends.reference import ReferenceBackend
 from model_server.decision_schema import ParsedDecision, parse_decision
 from model_server.engine import Engine
 from model_server.http_api import MAX_BODY_BYTES, MIN_TIMEOUT_S, create_app
-from model_server.server import HttpServer
 from services.codec import encode_jpeg
 from services.metrics import ServerMetrics
-from services.processes import free_port
+from tests.http_harness import reference_http_server
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -74,17 +73,8 @@ _SENT: Counter[str] = Counter()
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[str]:
-    registry = CollectorRegistry()
-    engine = Engine(ReferenceBackend(), "gpu-fuzz", ServerMetrics(registry))
-    engine.start()
-    port = free_port()
-    http = HttpServer(create_app(engine, registry), "127.0.0.1", port)
-    http.start()
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        http.stop()
-        engine.stop()
+    with reference_http_server("gpu-fuzz") as url:
+        yield url
 
 
 @schemathesis.check

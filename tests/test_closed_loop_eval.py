@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import re
 import signal
@@ -43,6 +42,7 @@ from evaluation.report import (
 )
 from protos import pb
 from services.domain import Stage
+from tests.waiting import group_pids, process_alive
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -274,20 +274,8 @@ def test_paper_srs_that_are_k_of_11_add_up() -> None:
 # ------------------------------------------------------------------- through the real processes
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def _pids(out: Path) -> list[int]:
-    return [int(line.split()[1]) for line in (out / "logs" / "pids").read_text().splitlines()]
+    return group_pids(out / "logs")
 
 
 @pytest.mark.slow
@@ -335,7 +323,7 @@ def test_short_closed_loop_run_and_its_report(tmp_path: Path) -> None:
         assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5_000
     # Router, server and the three edges have all exited.
     pids = _pids(tmp_path)
-    assert len(pids) == 5 and not [p for p in pids if _alive(p)]
+    assert len(pids) == 5 and not [p for p in pids if process_alive(p)]
 
 
 @pytest.mark.slow
@@ -348,7 +336,7 @@ def test_an_edge_that_cannot_start_is_an_infrastructure_failure(tmp_path: Path) 
     assert math.isnan(record.startup_s)
     assert "unknown config key 'camera.fsp'" in (tmp_path / "logs" / "edge-calculus-00.log").read_text()
     assert result.sr() == 0.0
-    assert not [p for p in _pids(tmp_path) if _alive(p)]
+    assert not [p for p in _pids(tmp_path) if process_alive(p)]
 
 
 @pytest.mark.slow
@@ -367,13 +355,13 @@ def test_ctrl_c_stops_every_process_of_the_run(tmp_path: Path) -> None:
         time.sleep(0.1)
     time.sleep(1.5)  # into the trial
     pids = _pids(tmp_path)
-    assert len(pids) == 3 and all(_alive(p) for p in pids), pids
+    assert len(pids) == 3 and all(process_alive(p) for p in pids), pids
     run.send_signal(signal.SIGINT)
     run.wait(timeout=30)
     end = time.monotonic() + 15
-    while [p for p in pids if _alive(p)] and time.monotonic() < end:
+    while [p for p in pids if process_alive(p)] and time.monotonic() < end:
         time.sleep(0.1)
-    assert not [p for p in pids if _alive(p)], "a process of the evaluation survived Ctrl-C"
+    assert not [p for p in pids if process_alive(p)], "a process of the evaluation survived Ctrl-C"
     assert not (tmp_path / "report.md").exists()
 
 

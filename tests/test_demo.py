@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -12,23 +11,12 @@ from pathlib import Path
 
 import pytest
 
+from tests.waiting import group_pids, process_alive
+
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 ROOT = Path(__file__).resolve().parents[1]
 BILIVLA = [sys.executable, "-m", "services.cli"]
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # A zombie still answers kill(0); it is gone for every practical purpose.
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 def test_demo_runs_the_three_stages(tmp_path: Path) -> None:
@@ -54,8 +42,8 @@ def test_demo_runs_the_three_stages(tmp_path: Path) -> None:
     assert Path(report["gif"]).stat().st_size > 10_000
     assert json.loads((tmp_path / "summary.json").read_text()) == report
     # Every process the demo started has exited.
-    pids = [int(line.split()[1]) for line in (tmp_path / "logs" / "pids").read_text().splitlines()]
-    assert len(pids) == 3 and not [p for p in pids if _alive(p)]
+    pids = group_pids(tmp_path / "logs")
+    assert len(pids) == 3 and not [p for p in pids if process_alive(p)]
 
 
 def test_ctrl_c_leaves_nothing_running(tmp_path: Path) -> None:
@@ -76,10 +64,10 @@ def test_ctrl_c_leaves_nothing_running(tmp_path: Path) -> None:
             break
     assert any("stage: entry navigation" in line for line in seen), "".join(seen)
     pids = [int(line.split()[1]) for line in pids_file.read_text().splitlines()]
-    assert len(pids) == 3 and all(_alive(p) for p in pids)
+    assert len(pids) == 3 and all(process_alive(p) for p in pids)
     demo.send_signal(signal.SIGINT)
     demo.wait(timeout=30)
     end = time.monotonic() + 15
-    while [p for p in pids if _alive(p)] and time.monotonic() < end:
+    while [p for p in pids if process_alive(p)] and time.monotonic() < end:
         time.sleep(0.1)
-    assert not [p for p in pids if _alive(p)], "a process of the demo survived Ctrl-C"
+    assert not [p for p in pids if process_alive(p)], "a process of the demo survived Ctrl-C"

@@ -27,7 +27,7 @@ test: setup
 
 lint: setup
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/mypy protos services edge_agent model_server sim bench evaluation training
+	$(VENV)/bin/mypy protos services apps edge_agent model_server sim bench evaluation training
 	$(VENV)/bin/hadolint deploy/edge.Dockerfile deploy/server.Dockerfile
 
 ## Container images: lint both Dockerfiles, resolve their deps, build the edge image and run its entry point.

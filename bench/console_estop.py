@@ -37,11 +37,11 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
+from apps.cart_watch import percentile  # noqa: E402
+from apps.demo import SIM_CAN_ARGS  # noqa: E402
 from protos import pb  # noqa: E402
 from services import keys  # noqa: E402
-from services.cart_watch import percentile  # noqa: E402
 from services.config import ZenohConfig  # noqa: E402
-from services.demo import SIM_CAN_ARGS  # noqa: E402
 from services.processes import ProcessGroup, free_port, wait_port  # noqa: E402
 from services.zenoh_session import open_session  # noqa: E402
 
@@ -131,12 +131,12 @@ class ConsoleStack:
         self.wait_state(lambda s: s.mode == pb.MODE_IDLE, timeout_s, "the edge's first EdgeState (idle)")
 
     def start_console(self) -> subprocess.Popen[bytes]:
-        """(Re)start the console service on its port (``python -m services.console``)."""
+        """(Re)start the console service on its port (``python -m apps.console``)."""
         if self._console_log is None:
             self._console_log = open(self.log_dir / "console.log", "wb")  # noqa: SIM115 - closed in close()
         proc = subprocess.Popen(
             [
-                sys.executable, "-m", "services.console", "--cart-id", self.cart_id, "--port",
+                sys.executable, "-m", "apps.console", "--cart-id", self.cart_id, "--port",
                 str(self.console_port), "--connect", self.endpoint,
             ],
             cwd=ROOT, stdout=self._console_log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,

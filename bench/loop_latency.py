@@ -30,10 +30,11 @@ sys.path.insert(0, str(ROOT))
 
 from bench.transport import WebsocketPair, ZenohPair  # noqa: E402
 from edge_agent.camera import CameraSource  # noqa: E402
+from edge_agent.config import CanConfig, EdgeConfig  # noqa: E402
 from edge_agent.motors import CanopenMotorBus  # noqa: E402
 from protos import pb  # noqa: E402
 from services.codec import encode_jpeg  # noqa: E402
-from services.config import CanConfig, EdgeConfig, load  # noqa: E402
+from services.config import load  # noqa: E402
 from services.domain import Joints  # noqa: E402
 from sim.drives import SimulatedCart  # noqa: E402
 
@@ -205,7 +206,7 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
             "supervisor.max_fallback_steps": 100000,
             "supervisor.max_fallback_retreat_rad": 1e9,
             "kinematics.theta_z_min_rad": -1e6,
-            "can.heartbeat_period_s": 0.1,  # see services.demo.SIM_CAN_ARGS
+            "can.heartbeat_period_s": 0.1,  # see apps.demo.SIM_CAN_ARGS
         },
     )
     cart = SimulatedCart(config.can)

@@ -54,10 +54,10 @@ from prometheus_client import CollectorRegistry  # noqa: E402
 from model_server.backends.base import Backend, BackendRequest  # noqa: E402
 from model_server.backends.qwen_vl import QwenVLBackend  # noqa: E402
 from model_server.engine import Engine  # noqa: E402
+from model_server.metrics import ServerMetrics  # noqa: E402
 from protos import pb  # noqa: E402
 from services.codec import decode_jpeg, encode_jpeg  # noqa: E402
 from services.domain import Stage  # noqa: E402
-from services.metrics import ServerMetrics  # noqa: E402
 from services.wire import STAGE_TO_PB  # noqa: E402
 
 CART_COUNTS = (1, 2, 4, 8)

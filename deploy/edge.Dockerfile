@@ -1,7 +1,7 @@
 # syntax=docker/dockerfile:1
 #
 # The OR cart's image: the edge agent (`bilivla edge`) and the operator console (`bilivla console`).
-# No torch, no CUDA, no model server, no simulator: only protos/, services/ and edge_agent/ go in.
+# No torch, no CUDA, no model server, no simulator: only protos/, services/, apps/ and edge_agent/ go in.
 #
 #   docker build -f deploy/edge.Dockerfile -t bilivla-edge:0.1.0 .
 #   docker run --rm bilivla-edge:0.1.0 --help
@@ -29,6 +29,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY protos protos
 COPY services services
+COPY apps apps
 COPY edge_agent edge_agent
 RUN python3 -m venv /opt/bilivla \
     && /opt/bilivla/bin/pip install --no-cache-dir ".[${EXTRAS}]"
@@ -52,7 +53,7 @@ ENV PATH=/opt/bilivla/bin:$PATH \
     BILIVLA_HEALTH_URL=http://127.0.0.1:9101/metrics
 # What this image promises, checked at build time: the edge imports without torch and without the
 # model server or the simulator, the recorder and the console's web stack are there.
-RUN python3 -c "import importlib.util as u, edge_agent.agent, edge_agent.motors, edge_agent.recorder, services.cli, services.console, fastapi, uvicorn; bad = [m for m in ('torch', 'transformers', 'peft', 'model_server', 'sim') if u.find_spec(m)]; assert not bad, bad" \
+RUN python3 -c "import importlib.util as u, edge_agent.agent, edge_agent.motors, edge_agent.recorder, apps.cli, apps.console, fastapi, uvicorn; bad = [m for m in ('torch', 'transformers', 'peft', 'model_server', 'sim') if u.find_spec(m)]; assert not bad, bad" \
     && bilivla --help > /dev/null \
     && bilivla edge --help > /dev/null
 USER 10001:10001

@@ -1,7 +1,7 @@
 # syntax=docker/dockerfile:1
 #
 # The GPU box's image: the model server (`bilivla serve`) with torch, transformers and peft, and the
-# model-version tools (`bilivla model …`). Only protos/, services/ and model_server/ go in.
+# model-version tools (`bilivla model …`). Only protos/, services/, apps/ and model_server/ go in.
 #
 #   docker build -f deploy/server.Dockerfile -t bilivla-server:0.1.0 .
 #   docker run --rm --gpus all -v /srv/bilivla/models:/models:ro bilivla-server:0.1.0 serve --help
@@ -30,6 +30,7 @@ WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY protos protos
 COPY services services
+COPY apps apps
 COPY model_server model_server
 # torch first, from the CUDA index (the same version pyproject.toml pins); then the project, whose
 # torch requirement that install already satisfies.
@@ -62,7 +63,7 @@ ENV PATH=/opt/bilivla/bin:$PATH \
     TRANSFORMERS_OFFLINE=1 \
     BILIVLA_HTTP_PORT=9102
 # What this image promises, checked at build time: the VLA stack imports, the edge agent is not here.
-RUN python3 -c "import importlib.util as u, torch, transformers, peft, model_server.server, model_server.backends.qwen_vl, services.cli; bad = [m for m in ('edge_agent', 'sim') if u.find_spec(m)]; assert not bad, bad" \
+RUN python3 -c "import importlib.util as u, torch, transformers, peft, model_server.server, model_server.backends.qwen_vl, apps.cli; bad = [m for m in ('edge_agent', 'sim') if u.find_spec(m)]; assert not bad, bad" \
     && bilivla --help > /dev/null \
     && bilivla serve --help > /dev/null
 USER 10001:10001

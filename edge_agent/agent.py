@@ -25,6 +25,7 @@ import zenoh
 from google.protobuf.message import DecodeError, Message
 
 from edge_agent.camera import CameraSource, CameraStaleError, Frame
+from edge_agent.config import EdgeConfig
 from edge_agent.inference import InferenceClient, InferenceResult
 from edge_agent.motors import MotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord
@@ -47,7 +48,6 @@ from edge_agent.wall_contact import WallContactDetector
 from protos import pb
 from services import keys
 from services.codec import encode_jpeg
-from services.config import EdgeConfig
 from services.domain import Joints, Mode
 from services.wire import PB_TO_CONTROL, PB_TO_STAGE, STAGE_TO_PB, joints_to_pb
 

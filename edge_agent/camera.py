@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from services.config import CameraConfig
+from edge_agent.config import CameraConfig
 
 
 class CameraError(RuntimeError):

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from services.config import KinematicsConfig
+from edge_agent.config import KinematicsConfig
 from services.domain import Action, Joints
 
 

@@ -67,8 +67,9 @@ from edge_agent.cia402 import (
     od_record,
     od_variable,
 )
+from edge_agent.config import CanConfig
 from services.cart import DriveSpec, counts_to_joints, joints_to_counts
-from services.config import CanConfig, ConfigError
+from services.config import ConfigError
 from services.domain import Joints
 
 log = logging.getLogger(__name__)

@@ -72,12 +72,12 @@ from mcap_protobuf.schema import build_file_descriptor_set
 from prometheus_client import CollectorRegistry, Gauge
 from prometheus_client import Counter as PromCounter
 
+from edge_agent.config import RecorderConfig
 from edge_agent.records import StepRecord
 from edge_agent.supervisor import CommandKind
 from edge_agent.telemetry import executed_message
 from protos import pb
 from services.codec import encode_jpeg
-from services.config import RecorderConfig
 from services.wire import joints_to_pb
 
 if TYPE_CHECKING:

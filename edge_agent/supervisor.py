@@ -56,8 +56,9 @@ import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
+from edge_agent.config import EdgeConfig, KinematicsConfig, SupervisorConfig
 from edge_agent.kinematics import clamp, delta, within_limits
-from services.config import ConfigError, EdgeConfig, KinematicsConfig, SupervisorConfig
+from services.config import ConfigError
 from services.decision_rule import is_wall_contact_label
 from services.domain import Action, Box, ControlCommand, FallbackReason, Joints, Mode, Stage, Target
 

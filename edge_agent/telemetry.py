@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import time
 
+from edge_agent.metrics import EdgeMetrics
 from edge_agent.records import StepRecord
 from edge_agent.supervisor import CommandKind, SupervisorState
 from protos import pb
 from services.domain import Joints
-from services.metrics import EdgeMetrics
 from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from services.config import WallDetectorConfig
+from edge_agent.config import WallDetectorConfig
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,7 @@ router and one model server (``bilivla serve --backend BACKEND *backend_args``) 
 loopback, then runs every trial of every task as an operator would: it never calls the policy.
 
 One trial = one fresh edge process (``python -m evaluation.closed_loop edge …``, below) on the
-simulated phantom, the same parts as ``bilivla edge --sim``: ``services.launch.build_edge`` (edge
+simulated phantom, the same parts as ``bilivla edge --sim``: ``apps.edge.build_edge`` (edge
 agent, safety supervisor, CANopen master, simulated CiA 402 drives on python-can's virtual bus). The
 only difference is where the drives' zero sits in the phantom: ``Phantom.start_joints(task, rng)`` for
 the trial's task, where ``bilivla edge --sim`` always homes at an entry-navigation start. A fresh
@@ -20,7 +20,7 @@ camera frame a step sees, and the host's load (deadline misses), depend on timin
 
 The operator's side, per trial: wait for the cart's liveliness and for it to see the server, send
 the task's StageCommand, ENABLE, then judge on the simulator's ground truth (``bilivla/sim/<cart>/
-truth``, never seen by the edge or the server) with ``services.demo.stage_succeeded``: the paper's
+truth``, never seen by the edge or the server) with ``apps.demo.stage_succeeded``: the paper's
 criteria (entry reached; calculus discovered; calculus centred and close, and the model's ``stop``
 executed). The trial ends on the first of:
 
@@ -36,7 +36,7 @@ executed). The trial ends on the first of:
 
 Steps: a ground-truth sample is published with each command, so it shows the view that step was
 decided on; a success is seen on the frame after the motion that achieved it, and ``steps`` counts
-that step too (as ``services.demo`` does). The steps after it, before the pause lands, are not counted.
+that step too (as ``apps.demo`` does). The steps after it, before the pause lands, are not counted.
 
 A trial whose edge does not come up is a failure too (``infrastructure=True``, so the report can say
 that the number is not the policy's): SR is always successes / trials.
@@ -402,7 +402,7 @@ class _TrialWatcher:
 
 
 def _is_model_step(e: Any) -> bool:
-    """A command that answered a model request (as ``services.demo`` counts steps)."""
+    """A command that answered a model request (as ``apps.demo`` counts steps)."""
     return bool(e.decision_latency_s > 0 or e.HasField("decision"))
 
 
@@ -432,7 +432,7 @@ def _run_trial(
             "camera.source": "sim",
             "zenoh.mode": "client",
             "zenoh.connect": [endpoint],
-            # As services.demo.SIM_CAN_ARGS: drives and master share one loaded Python process.
+            # As apps.demo.SIM_CAN_ARGS: drives and master share one loaded Python process.
             "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
             **plan.edge_overrides,
@@ -473,7 +473,7 @@ class _Outcome:
 
 
 class SuccessJudge:
-    """The paper's criterion (``services.demo.stage_succeeded``) on the ground truth, as it arrives.
+    """The paper's criterion (``apps.demo.stage_succeeded``) on the ground truth, as it arrives.
 
     A ground-truth sample and the ExecutedDecision of the same edge step carry the same ``seq``; the
     truth is published just before its command. Calculus localisation needs the model's ``stop``: it
@@ -491,8 +491,8 @@ class SuccessJudge:
 
     def feed(self, executed: Sequence[Any], truths: Sequence[Any]) -> bool:
         """Look at what arrived since the last call (both lists only grow); True once succeeded."""
+        from apps.demo import stage_succeeded
         from protos import pb
-        from services.demo import stage_succeeded
 
         for e in executed[self._seen_executed :]:
             if _is_model_step(e):
@@ -715,8 +715,9 @@ def edge_main(argv: Sequence[str] | None = None) -> int:
 
     import numpy as np
 
-    from services.config import ConfigError, EdgeConfig, load
-    from services.launch import EdgeStartError, build_edge
+    from apps.edge import EdgeStartError, build_edge
+    from edge_agent.config import EdgeConfig
+    from services.config import ConfigError, load
     from services.zenoh_session import ZenohConnectError, open_session
 
     stop = threading.Event()

@@ -1,9 +1,9 @@
-"""Command line of the dataset and of the offline evaluation (registered by ``services.cli``).
+"""Command line of the dataset and of the offline evaluation (registered by ``apps.cli``).
 
 ``data_app`` is the ``bilivla data`` group (``generate OUT --size --seed``); ``offline_eval`` is a
 command function for ``bilivla eval``: any backend on a split, scored like Table 1 (mIoU, PR).
 
-Only typer and the standard library are imported here at module level: ``services.cli`` imports
+Only typer and the standard library are imported here at module level: ``apps.cli`` imports
 this module in every install, the edge's (no sim, no model server, no torch) included.
 """
 

@@ -52,10 +52,10 @@ from typing import Any, TypedDict
 import cv2
 import numpy as np
 
+from edge_agent.config import KinematicsConfig
 from edge_agent.kinematics import clamp, delta
 from evaluation.labeller import label
 from services.codec import encode_jpeg
-from services.config import KinematicsConfig
 from services.domain import Action, Stage
 from sim.phantom import Phantom
 

@@ -16,7 +16,7 @@ and shown as "-" where not given. Our total SR is all successes / all trials (fo
 the mean of the task SRs, as the paper's own totals are where they add up).
 
 ``eval_command`` is the ``bilivla eval`` command (a typer signature); nothing heavy is imported at
-module level, so ``services.cli`` may import it on the edge extra.
+module level, so ``apps.cli`` may import it on the edge extra.
 """
 
 from __future__ import annotations

@@ -27,11 +27,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from model_server.backends.base import Backend, BackendRequest, BackendResult
+from model_server.metrics import ServerMetrics
 from model_server.shadow import ShadowTally
 from protos import pb
 from services.codec import CodecError, decode_jpeg
 from services.domain import Stage
-from services.metrics import ServerMetrics
 from services.wire import PB_TO_STAGE, TARGET_TO_PB, action_to_pb, box_to_pb
 
 log = logging.getLogger(__name__)

@@ -21,14 +21,14 @@ from prometheus_client import CollectorRegistry
 
 from model_server.admin import AdminFrontend
 from model_server.backends.base import Backend, create_backend
+from model_server.config import ServerConfig
 from model_server.engine import Engine
 from model_server.http_admin import add_admin_routes
 from model_server.http_api import create_app
+from model_server.metrics import ServerMetrics
 from model_server.models import CartWatch, ModelHost, open_version
 from model_server.registry import Registry
 from model_server.zenoh_frontend import ZenohFrontend
-from services.config import ServerConfig
-from services.metrics import ServerMetrics
 from services.zenoh_session import open_session
 
 log = logging.getLogger(__name__)

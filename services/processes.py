@@ -1,6 +1,6 @@
 """Starting and stopping our own processes (router, model server, edge) for the demo and the tests.
 
-Children run ``python -m services.cli …`` in their own process group; ``ProcessGroup.stop_all`` sends
+Children run ``python -m apps.cli …`` in their own process group; ``ProcessGroup.stop_all`` sends
 SIGINT (a clean Zenoh close), then SIGKILL to whatever is still there, so Ctrl-C leaves nothing running.
 """
 
@@ -47,7 +47,7 @@ class ProcessGroup:
         self._logs: list[IO[bytes]] = []
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
-        """Start ``python -m services.cli ARGS`` named ``name``; its output goes to ``<log_dir>/<name>.log``."""
+        """Start ``python -m apps.cli ARGS`` named ``name``; its output goes to ``<log_dir>/<name>.log``."""
         out: int | IO[bytes] = subprocess.DEVNULL
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -55,7 +55,7 @@ class ProcessGroup:
             self._logs.append(out)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *args],
+            [sys.executable, "-m", "apps.cli", *args],
             stdout=out,
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from edge_agent.camera import CameraSource, CameraUnavailableError, register_camera_source
-from services.config import CameraConfig
+from edge_agent.config import CameraConfig
 from services.domain import Joints, Stage
 from sim.phantom import GroundTruth, Phantom
 

@@ -55,8 +55,8 @@ from edge_agent.cia402 import (
     od_record,
     od_variable,
 )
+from edge_agent.config import CanConfig
 from services.cart import DriveSpec, counts_to_joints
-from services.config import CanConfig
 from services.domain import Joints
 
 log = logging.getLogger(__name__)

@@ -66,10 +66,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from edge_agent.config import CanConfig, KinematicsConfig
 from edge_agent.kinematics import clamp, delta
 from edge_agent.motors import CanopenMotorBus, MotorError
 from services.cart import joints_to_counts
-from services.config import CanConfig, KinematicsConfig
 from services.domain import Action, Joints, Stage
 from sim.drives import SimulatedCart
 from sim.phantom import GroundTruth, Phantom, PhantomConfig, SimView
@@ -139,7 +139,7 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
         self.reach_timeout_s = reach_timeout_s
         self.can_config = CanConfig(
             channel=f"gym-{uuid.uuid4().hex}",
-            # Drives and master share this Python process: see services.demo.SIM_CAN_ARGS.
+            # Drives and master share this Python process: see apps.demo.SIM_CAN_ARGS.
             heartbeat_period_s=0.1,
             sdo_timeout_s=1.0,
         )

@@ -10,8 +10,8 @@ from prometheus_client import CollectorRegistry
 from model_server.backends.reference import ReferenceBackend
 from model_server.engine import Engine
 from model_server.http_api import create_app
+from model_server.metrics import ServerMetrics
 from model_server.server import HttpServer
-from services.metrics import ServerMetrics
 from services.processes import free_port
 
 

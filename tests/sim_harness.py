@@ -13,12 +13,13 @@ from typing import Any
 
 import zenoh
 
+from apps.edge import EdgeProcess, build_edge
 from edge_agent.agent import EdgeAgent
+from edge_agent.config import EdgeConfig
 from edge_agent.records import StepRecord
 from protos import pb
 from services import keys
-from services.config import EdgeConfig, load
-from services.launch import EdgeProcess, build_edge
+from services.config import load
 from services.operator import CartLink
 from services.zenoh_session import client_config, open_session
 from sim.drives import SimulatedCart
@@ -45,7 +46,7 @@ class SimEdge:
             "metrics_port": 0,
             "step_hz": 5.0,
             "decision_deadline_s": 0.15,
-            # See services.demo.SIM_CAN_ARGS: drives and master share this loaded process.
+            # See apps.demo.SIM_CAN_ARGS: drives and master share this loaded process.
             "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
             # The phantom renders in 25-45 ms on one loaded core and shares it with the drives, the

@@ -16,7 +16,7 @@ from edge_agent.camera import (
     VideoFileCamera,
     open_camera,
 )
-from services.config import CameraConfig
+from edge_agent.config import CameraConfig
 
 pytestmark = pytest.mark.timeout(60)
 

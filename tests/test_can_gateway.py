@@ -19,9 +19,9 @@ import can
 import pytest
 from can.interfaces.virtual import VirtualBus
 
+from edge_agent.config import CanConfig
 from edge_agent.motors import CanopenMotorBus, MotorError
 from services.cart import joints_to_counts
-from services.config import CanConfig
 from services.domain import Joints
 from sim.can_gateway import SocketcandGateway, frame_line, parse_send
 from sim.drives import PowerState, SimulatedCart
@@ -156,7 +156,7 @@ def test_the_master_drives_the_cart_through_the_gateway(gateway: SocketcandGatew
 _EDGE_PROCESS = """
 import sys, time
 from edge_agent.motors import CanopenMotorBus
-from services.config import CanConfig
+from edge_agent.config import CanConfig
 from services.domain import Joints
 
 config = CanConfig(interface="socketcand", channel=sys.argv[1], socketcand_port=int(sys.argv[2]),

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def bilivla(*args: str) -> subprocess.CompletedProcess[str]:
     out = subprocess.run(
-        [sys.executable, "-m", "services.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "apps.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     # Usage errors come in a box wrapped to the terminal's width: compare the words only.
     out.stderr = " ".join(out.stderr.replace("│", " ").replace("╭", " ").replace("╰", " ").split())

@@ -405,7 +405,7 @@ def test_bilivla_eval_scores_a_dataset_and_runs_the_loop(tmp_path: Path) -> None
 
     def cli(*args: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            [sys.executable, "-m", "services.cli", *args],
+            [sys.executable, "-m", "apps.cli", *args],
             cwd=root,
             capture_output=True,
             text=True,

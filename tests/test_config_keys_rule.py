@@ -6,8 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from edge_agent.config import EdgeConfig
+from model_server.config import ServerConfig
 from services import keys
-from services.config import ConfigError, EdgeConfig, ServerConfig, load
+from services.config import ConfigError, load
 from services.decision_rule import RuleConfig, best_bend, decide, is_wall_contact_label
 from services.domain import WHOLE_IMAGE, Action, Box, Stage, Target
 

@@ -26,11 +26,11 @@ import zenoh
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
+from apps.cart_watch import edge_link, percentile
+from apps.console import ConsoleSettings, frame_message, parse_command, run_console, same_origin
 from bench.console_estop import ConsoleStack, NodeScript, browser_missing
 from protos import pb
 from services import keys
-from services.cart_watch import edge_link, percentile
-from services.console import ConsoleSettings, frame_message, parse_command, run_console, same_origin
 from services.domain import ControlCommand, Stage
 from services.processes import free_port, wait_port
 from tests.waiting import wait_for
@@ -245,7 +245,7 @@ def _status_cli(stack: ConsoleStack) -> subprocess.CompletedProcess[str]:
         [
             sys.executable,
             "-m",
-            "services.status_cli",
+            "apps.status",
             "--cart-id",
             stack.cart_id,
             "--connect",

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from edge_agent.config import KinematicsConfig
 from edge_agent.kinematics import clamp, delta
 from evaluation.dataset import PAPER_FRAMES, SPLITS, DatasetConfig, FrameRecord, generate, load_records, read_image
 from evaluation.labeller import label
-from services.config import KinematicsConfig
 from services.domain import Action, Box, Joints, Stage
 from sim.phantom import Phantom
 

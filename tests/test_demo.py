@@ -16,7 +16,7 @@ from tests.waiting import group_pids, process_alive
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
 
 ROOT = Path(__file__).resolve().parents[1]
-BILIVLA = [sys.executable, "-m", "services.cli"]
+BILIVLA = [sys.executable, "-m", "apps.cli"]
 
 
 def test_demo_runs_the_three_stages(tmp_path: Path) -> None:

@@ -36,9 +36,11 @@ import typer
 import typer.main
 import yaml
 
-from services import cli
-from services.certs import DEFAULT_IDENTITIES, parse_identity
-from services.config import EdgeConfig, ServerConfig, load
+from apps import cli
+from apps.certs import DEFAULT_IDENTITIES, parse_identity
+from edge_agent.config import EdgeConfig
+from model_server.config import ServerConfig
+from services.config import load
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -133,11 +135,11 @@ def build_images_module() -> ModuleType:
 
 
 def cli_options(command: str) -> set[str]:
-    """Every option our CLI's ``command`` takes (``console``: services.console's, until it is registered)."""
+    """Every option our CLI's ``command`` takes (``console``: apps.console's, until it is registered)."""
     group = typer.main.get_command(cli.app)
     assert isinstance(group, typer.core.TyperGroup)
     if command not in group.commands and command == "console":
-        from services.console import console
+        from apps.console import console
 
         app = typer.Typer()
         app.command()(console)

@@ -14,11 +14,11 @@ from prometheus_client import CollectorRegistry
 from edge_agent.inference import InferenceClient
 from model_server.backends.base import Backend, BackendRequest, BackendResult, ModelInfo
 from model_server.engine import Engine
+from model_server.metrics import ServerMetrics
 from model_server.zenoh_frontend import ZenohFrontend
 from protos import pb
 from services.codec import encode_jpeg
 from services.domain import Action, Box, FallbackReason, Target
-from services.metrics import ServerMetrics
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -179,8 +179,8 @@ def test_over_zenoh_end_to_end(zsession) -> None:  # type: ignore[no-untyped-def
 def test_server_exports_metrics_over_http(zsession, router_port: int) -> None:  # type: ignore[no-untyped-def]
     import httpx
 
+    from model_server.config import ServerConfig
     from model_server.server import ModelServer
-    from services.config import ServerConfig
     from services.processes import free_port
     from services.zenoh_session import client_config
 
@@ -265,8 +265,8 @@ class GatedBackend(ScriptedBackend):
 
 
 def _server(backend: Backend, router_port: int, port: int):  # type: ignore[no-untyped-def]
+    from model_server.config import ServerConfig
     from model_server.server import ModelServer
-    from services.config import ServerConfig
     from services.zenoh_session import client_config
 
     return ModelServer(ServerConfig(server_id="gpu-r", http_port=port, zenoh=client_config(router_port)), backend)

@@ -43,8 +43,8 @@ from model_server.backends.reference import ReferenceBackend
 from model_server.decision_schema import ParsedDecision, parse_decision
 from model_server.engine import Engine
 from model_server.http_api import MAX_BODY_BYTES, MIN_TIMEOUT_S, create_app
+from model_server.metrics import ServerMetrics
 from services.codec import encode_jpeg
-from services.metrics import ServerMetrics
 from tests.http_harness import reference_http_server
 
 pytestmark = pytest.mark.timeout(120)

@@ -157,7 +157,7 @@ def test_train_command(trained: tuple[Path, Path, ILTrainResult], tmp_path: Path
 
 
 def test_cli_modules_import_nothing_heavy() -> None:
-    """services.cli registers these apps in every install: importing them must not pull torch or the sim."""
+    """apps.cli registers these apps in every install: importing them must not pull torch or the sim."""
     code = (
         "import sys, evaluation.data_cli, training.il; "
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in {'torch', 'sim', 'model_server', 'datasets'}); "

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from edge_agent.config import KinematicsConfig
 from edge_agent.kinematics import clamp, delta, joint_limits, within_limits
-from services.config import KinematicsConfig
 from services.domain import Action, Joints
 
 DEFAULT = KinematicsConfig()  # bend 0.06, insertion 0.4, limits ±1.2 / ±1.2 / [−2, 40], step 0.5

@@ -61,7 +61,7 @@ def test_edge_extra_installs_without_torch(tmp_path: Path) -> None:
     assert not installed & HEAVY, f"the edge extra pulled in {installed & HEAVY}"
     code = (
         "import sys; import edge_agent.agent, edge_agent.motors, edge_agent.supervisor, edge_agent.wall_contact, "
-        "services.cli; bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "apps.cli; bad = sorted(m for m in sys.modules if m.split('.')[0] in "
         f"{sorted(HEAVY | {'model_server', 'sim'})!r}); assert not bad, bad; print('ok')"
     )
     out = subprocess.run([str(py), "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path)

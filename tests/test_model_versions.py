@@ -23,12 +23,12 @@ from transformers import Qwen3VLForConditionalGeneration
 from edge_agent.inference import InferenceClient
 from model_server.admin import send_command
 from model_server.backends.tiny_qwen import init_tiny, save_tiny_adapter
+from model_server.config import ServerConfig
 from model_server.registry import Registry, pack
 from model_server.server import ModelServer
 from protos import pb
 from services import keys
 from services.codec import encode_jpeg
-from services.config import ServerConfig
 from services.domain import FallbackReason
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
@@ -359,7 +359,7 @@ def test_cli_lists_and_activates_over_zenoh(stack: Stack) -> None:
 
     _activate(stack, "bilivla/1.0")
     root = Path(__file__).resolve().parents[1]
-    base = [sys.executable, "-m", "services.cli", "model"]
+    base = [sys.executable, "-m", "apps.cli", "model"]
     where = ["--server", SERVER, "--connect", f"tcp/127.0.0.1:{stack.router_port}"]
     env = {"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"}
     listing = subprocess.run([*base, "list", *where], cwd=root, capture_output=True, text=True, timeout=60, env=env)
@@ -389,7 +389,7 @@ def test_pack_cli_writes_a_version(tmp_path: Path, stack: Stack) -> None:
     shutil.copytree(stack.root.parent / "adapter-a", src)
     out = subprocess.run(
         [
-            *(sys.executable, "-m", "services.cli", "model", "pack", str(src), "--name", "bilivla"),
+            *(sys.executable, "-m", "apps.cli", "model", "pack", str(src), "--name", "bilivla"),
             *("--version", "3.0", "--registry", str(tmp_path / "reg")),
             *("--base", str(stack.root.parent / "base"), "--sr", "0.9"),
         ],

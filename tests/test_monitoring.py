@@ -29,8 +29,9 @@ import yaml
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
+from edge_agent.metrics import MODE_VALUES, EdgeMetrics
+from model_server.metrics import ServerMetrics
 from services.domain import Action, ControlCommand, FallbackReason, Stage
-from services.metrics import MODE_VALUES, EdgeMetrics, ServerMetrics
 
 ROOT = Path(__file__).resolve().parents[1]
 PROMETHEUS_YML = ROOT / "deploy/prometheus/prometheus.yml"
@@ -485,8 +486,8 @@ def _prometheus(config: dict[str, Any], workdir: Path) -> Iterator[httpx.Client]
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Router, model server (HTTP /metrics), edge --sim (/metrics) and Prometheus, all on loopback;
     the cart is instructed (entry navigation) and enabled so decisions flow."""
+    from apps.demo import SIM_CAN_ARGS
     from services.config import ZenohConfig
-    from services.demo import SIM_CAN_ARGS
     from services.operator import CartLink
     from services.processes import ProcessGroup, free_port, wait_port
     from services.wire import STAGE_TO_PB

@@ -15,6 +15,7 @@ import can
 import pytest
 from can.interfaces.virtual import VirtualBus
 
+from edge_agent.config import CanConfig
 from edge_agent.motors import (
     CanopenMotorBus,
     DriveFaultError,
@@ -23,7 +24,7 @@ from edge_agent.motors import (
     MotorError,
 )
 from services.cart import joints_to_counts
-from services.config import CanConfig, ConfigError
+from services.config import ConfigError
 from services.domain import Joints
 from sim.drives import EMCY_OVERCURRENT, PowerState, SimulatedCart
 from tests.waiting import wait_for

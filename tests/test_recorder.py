@@ -32,17 +32,17 @@ from prometheus_client import CollectorRegistry
 from prometheus_client.parser import text_string_to_metric_families
 from typer.testing import CliRunner
 
+from apps.record import record_app
 from edge_agent.camera import Frame
+from edge_agent.config import RecorderConfig
 from edge_agent.inference import InferenceResult, ValidDecision
 from edge_agent.recorder import TOPICS, FlightRecorder, RecordingReader, topic
 from edge_agent.records import StepRecord
 from edge_agent.supervisor import Command, CommandKind
 from protos import pb
 from services.codec import decode_jpeg, encode_jpeg
-from services.config import RecorderConfig
 from services.domain import Action, Box, FallbackReason, Joints, Mode, Stage, Target
 from services.processes import ProcessGroup, free_port
-from services.record_cli import record_app
 from services.wire import ACTION_TO_PB, STAGE_TO_PB, joints_to_pb
 
 if TYPE_CHECKING:
@@ -479,7 +479,7 @@ def test_record_export_writes_the_evaluation_dataset_layout(tmp_path: Path) -> N
 
 
 def _edge_args(endpoint: str, cart: str, directory: Path, *extra: str) -> list[str]:
-    from services.demo import SIM_CAN_ARGS
+    from apps.demo import SIM_CAN_ARGS
 
     return [
         "edge",
@@ -564,7 +564,7 @@ def test_kill_9_loses_at_most_a_second(router_port: int, zsession: SessionFactor
     assert recorded_steps >= last_seen.steps - 4  # 4 Hz: at most a second of steps
     # The CLI reads the unfinished file too.
     out = subprocess.run(
-        [sys.executable, "-m", "services.record_cli", "inspect", "--json", str(path)],
+        [sys.executable, "-m", "apps.record", "inspect", "--json", str(path)],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -617,7 +617,8 @@ def test_a_full_disk_never_stops_the_loop(router_port: int, zsession: SessionFac
 
 
 def test_recorder_config_is_checked_on_load() -> None:
-    from services.config import ConfigError, EdgeConfig, load
+    from edge_agent.config import EdgeConfig
+    from services.config import ConfigError, load
 
     config = load(None, EdgeConfig, {"recorder.directory": "/data/rec", "recorder.rotate_s": 60})
     assert config.recorder.directory == "/data/rec" and config.recorder.rotate_s == 60.0

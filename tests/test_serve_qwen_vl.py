@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_tiny_checkpoint_served_over_zenoh_and_http(tmp_path: Path, zsession, router_port: int) -> None:  # type: ignore[no-untyped-def]
     model, adapter = tmp_path / "tiny", tmp_path / "tiny-lora"
     out = subprocess.run(
-        [sys.executable, "-m", "services.cli", "model", "init-tiny", str(model), "--adapter", str(adapter)],
+        [sys.executable, "-m", "apps.cli", "model", "init-tiny", str(model), "--adapter", str(adapter)],
         cwd=ROOT,
         capture_output=True,
         text=True,

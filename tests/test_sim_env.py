@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
+from edge_agent.config import KinematicsConfig
 from services.cart import counts_to_joints, joints_to_counts
-from services.config import KinematicsConfig
 from services.domain import Action, Joints, Stage
 from sim.env import (
     ACTIONS,

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from edge_agent.camera import CameraStaleError, Frame, open_camera
-from services.config import CameraConfig, KinematicsConfig
+from edge_agent.config import CameraConfig, KinematicsConfig
 from services.domain import Action, Joints, Stage, Target
 from sim.camera import SimCamera, register
 from sim.phantom import GroundTruth, Phantom, SimView

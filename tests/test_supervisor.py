@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
+from edge_agent.config import KinematicsConfig, SupervisorConfig
 from edge_agent.kinematics import clamp, delta, within_limits
 from edge_agent.supervisor import (
     MOVING_MODES,
@@ -35,7 +36,7 @@ from edge_agent.supervisor import (
     WallContactChanged,
     transition,
 )
-from services.config import ConfigError, KinematicsConfig, SupervisorConfig
+from services.config import ConfigError
 from services.decision_rule import is_wall_contact_label
 from services.domain import (
     WHOLE_IMAGE,

@@ -256,10 +256,10 @@ def test_two_sft_and_two_grpo_steps_train_save_and_pack(work: Work, trained: dic
 @pytest.mark.timeout(240)
 def test_the_packed_versions_are_served_over_zenoh(work: Work, trained: dict[str, object]) -> None:
     from edge_agent.inference import InferenceClient
+    from model_server.config import ServerConfig
     from model_server.server import ModelServer
     from protos import pb
     from services.codec import encode_jpeg
-    from services.config import ServerConfig
     from services.processes import free_port
     from services.zenoh_session import client_config, open_session, router_config
 

@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
+from edge_agent.config import WallDetectorConfig
 from edge_agent.wall_contact import WallContactDetector
-from services.config import WallDetectorConfig
 from services.domain import Action, Joints, Stage
 from sim.camera import sensor_noise
 from tests.test_sim_phantom import SEEDS, apply, oracle_episode, phantom, start

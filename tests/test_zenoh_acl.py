@@ -16,14 +16,15 @@ import pytest
 import zenoh
 from cryptography import x509
 
+from apps.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
 from edge_agent.inference import InferenceClient
 from model_server.admin import send_command
+from model_server.config import ServerConfig
 from model_server.server import ModelServer
 from protos import pb
 from services import keys
-from services.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
 from services.codec import encode_jpeg
-from services.config import ServerConfig, TlsConfig, ZenohConfig
+from services.config import TlsConfig, ZenohConfig
 from services.processes import free_port
 from services.zenoh_session import ZenohConnectError, open_session
 
@@ -230,7 +231,7 @@ def test_operator_tools_speak_mtls_with_their_identity(
     import sys
 
     port, _ = router
-    command = [sys.executable, "-m", "services.cli", "model", "list", "--server", "gpu-1", "--timeout", "3"]
+    command = [sys.executable, "-m", "apps.cli", "model", "list", "--server", "gpu-1", "--timeout", "3"]
     command += ["--connect", f"tls/127.0.0.1:{port}"]
 
     def run(**env: str) -> subprocess.CompletedProcess[str]:

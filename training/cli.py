@@ -1,6 +1,6 @@
 """``bilivla train sft`` and ``bilivla train grpo``: the two BiliVLA training stages on the command line.
 
-``train_app_vla`` is a typer app with the commands ``sft`` and ``grpo``; ``services.cli`` merges them into
+``train_app_vla`` is a typer app with the commands ``sft`` and ``grpo``; ``apps.cli`` merges them into
 ``bilivla train`` beside ``il``. torch, transformers and the model server are imported only when a
 command runs, so registering the app costs an edge-only install nothing.
 

@@ -11,7 +11,7 @@ It writes ``out_dir/model.safetensors`` and ``out_dir/config.json`` (the archite
 parameters, the per-epoch losses, and the scores on the validation split measured through
 ``ILCNNBackend`` and ``evaluation.metrics.evaluate_backend``, the path a served model takes).
 
-torch and the model server are imported only inside ``train_il``, so that ``services.cli`` can
+torch and the model server are imported only inside ``train_il``, so that ``apps.cli`` can
 register ``train_app`` without pulling torch into an edge-only install.
 
 Raises ``FileNotFoundError`` for a missing dataset split or image, ``ValueError`` for bad parameters

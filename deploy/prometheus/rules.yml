@@ -1,4 +1,4 @@
-# Alerts on the metrics of services/metrics.py, grouped by the target labels of prometheus.yml
+# Alerts on the metrics of edge_agent/metrics.py and model_server/metrics.py, grouped by the target labels of prometheus.yml
 # (job, instance, and cart or server). Check: promtool check rules deploy/prometheus/rules.yml.
 # tests/test_monitoring.py also runs `promtool test rules` on each alert and loads them into a
 # real Prometheus.

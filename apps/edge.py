@@ -18,14 +18,15 @@ from prometheus_client import CollectorRegistry
 
 from edge_agent.agent import EdgeAgent
 from edge_agent.camera import CameraError, CameraSource, open_camera
+from edge_agent.config import EdgeConfig
+from edge_agent.metrics import MODE_VALUES, EdgeMetrics
 from edge_agent.motors import CanopenMotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord
 from edge_agent.supervisor import Supervisor
 from edge_agent.telemetry import MetricsSubscriber
 from protos import pb
 from services import keys
-from services.config import EdgeConfig
-from services.metrics import MODE_VALUES, EdgeMetrics, serve_metrics
+from services.metrics import serve_metrics
 from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
 from services.zenoh_session import ZenohConnectError, open_session
 

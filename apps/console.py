@@ -1,6 +1,6 @@
 """``bilivla console``: the operator's web console, a small FastAPI service beside the edge agent.
 
-It opens its own Zenoh client session, watches one cart (``services.cart_watch``) and pushes to
+It opens its own Zenoh client session, watches one cart (``apps.cart_watch``) and pushes to
 every browser over one WebSocket (``/ws``):
 
 * text frames: ``{"type": "status", …}`` snapshots (coalesced, at most ``status_hz`` a second plus
@@ -15,7 +15,7 @@ WebSocket reconnects). Commands need a same-origin browser (Origin header) and, 
 ``X-Bilivla-Console`` header, so another web page cannot command the cart through the operator's browser.
 
 The overlays of the paper's Fig. 5 are drawn in the page on a canvas above the untouched JPEG
-(``console_static/overlay.js``, the twin of ``services/overlay.py``): the service stays free of
+(``console_static/overlay.js``, the twin of ``apps/overlay.py``): the service stays free of
 OpenCV and image work, the overlay of frame N appears when ExecutedDecision N arrives (after the
 frame), and the supervisor's override is a DOM banner that cannot be mistaken for model output.
 
@@ -47,7 +47,8 @@ from urllib.parse import urlparse
 
 import typer
 
-from services.config import ConfigError, EdgeConfig, KinematicsConfig, load
+from edge_agent.config import EdgeConfig, KinematicsConfig
+from services.config import ConfigError, load
 from services.domain import ControlCommand, Stage
 
 if TYPE_CHECKING:
@@ -126,7 +127,7 @@ class Console:
     """The service: a CartWatch and a CartLink on one Zenoh session, and the FastAPI app on top."""
 
     def __init__(self, settings: ConsoleSettings, session: "zenoh.Session") -> None:
-        from services.cart_watch import CartWatch
+        from apps.cart_watch import CartWatch
         from services.operator import CartLink
 
         self.settings = settings
@@ -443,7 +444,7 @@ def console(
 
 
 def _main() -> None:
-    # `python -m services.console` works before (and besides) the `bilivla console` registration.
+    # `python -m apps.console` works before (and besides) the `bilivla console` registration.
     app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     app.command()(console)
     app()

@@ -15,7 +15,7 @@ The label is what the model decided (its target, box and action), not what the s
 ``executed_action`` and ``reason`` say what happened, so a fallback or an override can be filtered out.
 An episode is one stage run of one file: it ends when the stage changes or the file ends.
 
-Also runs as ``python -m services.record_cli``.
+Also runs as ``python -m apps.record``.
 """
 
 from __future__ import annotations

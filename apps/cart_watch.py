@@ -25,9 +25,9 @@ from typing import Any
 import zenoh
 from google.protobuf.message import DecodeError
 
+from edge_agent.config import KinematicsConfig
 from protos import pb
 from services import keys
-from services.config import KinematicsConfig
 from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, PB_TO_TARGET
 
 log = logging.getLogger(__name__)

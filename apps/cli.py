@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -77,6 +78,16 @@ def _load(path: Path | None, cls: type, sets: list[str] | None, **direct: Any) -
         raise typer.Exit(2) from exc
 
 
+@dataclass
+class RouterConfig:
+    zenoh: cfg.ZenohConfig = field(
+        default_factory=lambda: cfg.ZenohConfig(mode="router", listen=["tcp/127.0.0.1:7447"])
+    )
+
+    def validate(self) -> None:
+        self.zenoh.validate()
+
+
 def _stop_event() -> threading.Event:
     stop = threading.Event()
 
@@ -110,7 +121,7 @@ def router(
     _setup_logging(verbose)
     from services.zenoh_session import ZenohConnectError, open_session
 
-    conf: cfg.RouterConfig = _load(config, cfg.RouterConfig, None, **_zenoh_overrides(None, None, listen))
+    conf: RouterConfig = _load(config, RouterConfig, None, **_zenoh_overrides(None, None, listen))
     stop = _stop_event()
     try:
         session = open_session(conf.zenoh)
@@ -143,6 +154,7 @@ def serve(
     """Run a model server answering Observations on bilivla/infer/<pool>."""
     _setup_logging(verbose)
     from model_server.backends.base import BackendError
+    from model_server.config import ServerConfig
     from model_server.registry import RegistryError
     from model_server.server import ModelServer
     from services.zenoh_session import ZenohConnectError
@@ -157,7 +169,7 @@ def serve(
         "registry": registry,
         "version": version,
     }
-    conf: cfg.ServerConfig = _load(config, cfg.ServerConfig, set_, **direct, **_zenoh_overrides(mode, connect))
+    conf: ServerConfig = _load(config, ServerConfig, set_, **direct, **_zenoh_overrides(mode, connect))
     stop = _stop_event()
     try:
         ModelServer(conf).run(stop)
@@ -184,12 +196,13 @@ def edge(
 ) -> None:
     """Run the edge agent: camera → model server → safety supervisor → CANopen drives."""
     _setup_logging(verbose)
-    from services.launch import EdgeStartError, run_edge
+    from apps.edge import EdgeStartError, run_edge
+    from edge_agent.config import EdgeConfig
 
     direct = {"cart_id": cart_id, "step_hz": step_hz, "decision_deadline_s": deadline, "metrics_port": metrics_port}
     if sim:
         direct["camera.source"] = "sim"
-    conf: cfg.EdgeConfig = _load(config, cfg.EdgeConfig, set_, **direct, **_zenoh_overrides(mode, connect))
+    conf: EdgeConfig = _load(config, EdgeConfig, set_, **direct, **_zenoh_overrides(mode, connect))
     stop = _stop_event()
     try:
         run_edge(conf, stop, sim_seed=seed if sim or conf.camera.source == "sim" else None)
@@ -266,13 +279,17 @@ def control(
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
 
 
-from services.console import console as _console_command  # noqa: E402 - the CLI's commands, in order
-from services.record_cli import record_app  # noqa: E402
-from services.status_cli import status as _status_command  # noqa: E402
-
-app.command("console")(_console_command)
-app.command("status")(_status_command)
-app.add_typer(record_app, name="record")
+try:  # the cart's commands; the server image ships without edge_agent/
+    from apps.console import console as _console_command
+    from apps.record import record_app
+    from apps.status import status as _status_command
+except ModuleNotFoundError as exc:
+    if exc.name != "edge_agent":
+        raise
+else:
+    app.command("console")(_console_command)
+    app.command("status")(_status_command)
+    app.add_typer(record_app, name="record")
 try:  # the edge and server images ship without evaluation/ (and its matplotlib, datasets)
     from evaluation.data_cli import data_app
     from evaluation.report import eval_command
@@ -306,7 +323,7 @@ def demo(
 ) -> None:
     """The closed loop on the simulated phantom: router, server and edge as processes, three ERCP stages."""
     _setup_logging(verbose)
-    from services.demo import DemoOptions, format_report, run_demo
+    from apps.demo import DemoOptions, format_report, run_demo
 
     report = run_demo(DemoOptions(seed=seed, step_hz=step_hz, max_steps=max_steps, out=out, quiet=as_json))
     if as_json:
@@ -544,7 +561,7 @@ def certs_init(
     ] = None,
 ) -> None:
     """Create a CA (once) and a certificate per identity; the common name is the role the routers check."""
-    from services.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
+    from apps.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
 
     try:
         written = init_certs(directory, [parse_identity(i) for i in identity or DEFAULT_IDENTITIES])

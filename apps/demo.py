@@ -285,8 +285,8 @@ def write_gif(path: Path, executed: list[pb.ExecutedDecision], frames: dict[int,
     import cv2
     import imageio.v3 as iio
 
+    from apps.overlay import draw_decision
     from services.codec import decode_jpeg
-    from services.overlay import draw_decision
 
     images = []
     for e in executed:

@@ -129,8 +129,9 @@ def status(
     from rich.console import Console
     from rich.live import Live
 
-    from services.cart_watch import CartWatch
-    from services.config import ConfigError, EdgeConfig, KinematicsConfig, load
+    from apps.cart_watch import CartWatch
+    from edge_agent.config import EdgeConfig, KinematicsConfig
+    from services.config import ConfigError, load
     from services.zenoh_session import ZenohConnectError, open_session, operator_config
 
     try:
@@ -177,7 +178,7 @@ def status(
 
 
 if __name__ == "__main__":
-    # `python -m services.status_cli` works before (and besides) the `bilivla status` registration.
+    # `python -m apps.status` works before (and besides) the `bilivla status` registration.
     _app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
     _app.command()(status)
     _app()

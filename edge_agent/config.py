@@ -1,0 +1,177 @@
+"""The edge agent's configuration: ``EdgeConfig`` and its sections, loaded with ``services.config.load``.
+
+The comment above a field is its documentation (``bilivla edge --set key=value`` takes any of them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.cart import DEFAULT_DRIVES, DriveSpec
+from services.config import ConfigError, ZenohConfig, require_positive
+
+
+@dataclass
+class CameraConfig:
+    # sim (the simulated phantom), opencv (a capture device) or file (a video file).
+    source: str = "sim"
+    # OpenCV device index or path, for source = "opencv".
+    device: str = "0"
+    # Video file, for source = "file"; it loops at its end.
+    path: str = ""
+    fps: float = 30.0
+    width: int = 640
+    height: int = 480
+    # A frame older than this (edge monotonic clock) is stale: the supervisor holds and faults.
+    max_frame_age_s: float = 0.2
+    # How long the edge waits at start for the camera's first frame before refusing to start.
+    first_frame_timeout_s: float = 10.0
+
+
+@dataclass
+class CanConfig:
+    # python-can interface: socketcan on a real cart, virtual for the simulator and tests.
+    interface: str = "virtual"
+    channel: str = "bilivla-cart"
+    bitrate: int = 1_000_000
+    # Node id under which the master's heartbeat is produced (0x700 + id).
+    master_node_id: int = 127
+    # Master heartbeat period; each drive's consumer time (0x1016) is three of these.
+    heartbeat_period_s: float = 0.05
+    # SYNC period; drives send actual positions (TPDO1) on every SYNC.
+    sync_period_s: float = 0.01
+    # How long to wait for each drive when connecting before naming it as silent.
+    connect_timeout_s: float = 2.0
+    # Time a drive has to answer each SDO while the master configures it.
+    sdo_timeout_s: float = 0.3
+    drives: tuple[DriveSpec, ...] = DEFAULT_DRIVES
+    # socketcand server for interface = "socketcand": a CAN bus served over TCP (the simulator's
+    # sim.can_gateway on loopback, or socketcand on a remote CAN host).
+    socketcand_host: str = "127.0.0.1"
+    # TCP port of that server (29536 is socketcand's default).
+    socketcand_port: int = 29536
+
+
+@dataclass
+class KinematicsConfig:
+    # Increment of a bend knob per bending action, rad (diagonals move both knobs by this).
+    bend_step_rad: float = 0.06
+    # Increment of the insertion roller per forward / backward action, rad.
+    insertion_step_rad: float = 0.4
+    # Joint limits, rad.
+    theta_x_limit_rad: float = 1.2
+    theta_y_limit_rad: float = 1.2
+    theta_z_min_rad: float = -2.0
+    theta_z_max_rad: float = 40.0
+    # Largest change of any joint in one command, rad (rate limit).
+    max_step_rad: float = 0.5
+
+
+@dataclass
+class SupervisorConfig:
+    # Consecutive fallback retreats allowed before the supervisor holds and latches a fault.
+    max_fallback_steps: int = 4
+    # Total insertion retreat allowed in one fallback episode, roller rad.
+    max_fallback_retreat_rad: float = 2.0
+
+
+@dataclass
+class WallDetectorConfig:
+    # Run the model-independent wall-contact detector at camera rate.
+    enabled: bool = True
+    # Fraction of the frame that must be saturated red tissue for contact (tissue over half the lens
+    # already hides the lumen: the paper labels such occluded views wall contact too).
+    red_fraction: float = 0.45
+    # Below this variance of the Laplacian the view counts as blurred (pressed against tissue).
+    max_sharpness: float = 60.0
+    # Width the frame is downscaled to before the checks, pixels (speed; the decision needs no detail).
+    analysis_width: int = 160
+    # Red-out hues: from red up to this hue (degrees; 40 takes orange and the brown glow of a stone) …
+    warm_hue_max_deg: float = 40.0
+    # … and this far below 360 degrees (magenta-red).
+    red_hue_wrap_deg: float = 20.0
+    # Smallest HSV saturation (0–1) of a red-out pixel: mucosa at a normal distance is paler.
+    min_saturation: float = 0.65
+    # Smallest HSV value (0–1) of a red-out pixel: tissue on the lens is brightly lit.
+    min_value: float = 0.25
+
+
+@dataclass
+class RecorderConfig:
+    """The flight recorder (``edge_agent.recorder``): every step to MCAP, off the control thread."""
+
+    # Record every step to MCAP files (a real cart should never turn this off).
+    enabled: bool = True
+    # Folder of the recordings, created if missing (a cart's config points it at its data disk).
+    directory: str = "artifacts/recordings"
+    # Start a new file once the current one holds this many bytes.
+    rotate_bytes: int = 256 * 1024 * 1024
+    # Start a new file after this many seconds.
+    rotate_s: float = 900.0
+    # A chunk is closed once it holds this many bytes (MCAP chunk_size) …
+    chunk_size: int = 1024 * 1024
+    # … and at the latest this many seconds after its first message: at most this much is lost when the
+    # edge is killed (kill -9, not power loss: no fsync). At most 1 s, the promise of the issue.
+    flush_period_s: float = 0.5
+    # Below this much free space on the recordings' file system, recording stops with an alarm (log
+    # error, metric bilivla_edge_recorder_alarm); it resumes in a new file once 1.5 × this much (and at
+    # least 64 MiB more) is free again.
+    min_free_bytes: int = 512 * 1024 * 1024
+    # Records waiting for the writer; when full the oldest is dropped and counted (never blocks the loop).
+    queue_size: int = 2048
+    # Chunk compression: zstd, lz4 or none.
+    compression: str = "zstd"
+
+    def validate(self) -> None:
+        require_positive(self, "rotate_bytes", "rotate_s", "chunk_size", "flush_period_s", "queue_size")
+        if self.flush_period_s > 1.0:
+            raise ConfigError(
+                f"recorder.flush_period_s must be at most 1 s (what a kill -9 may lose), not {self.flush_period_s}"
+            )
+        if self.min_free_bytes < 0:
+            raise ConfigError(f"recorder.min_free_bytes must not be negative, not {self.min_free_bytes}")
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise ConfigError(f"recorder.compression must be zstd, lz4 or none, not {self.compression!r}")
+        if not self.directory:
+            raise ConfigError("recorder.directory must name a folder")
+
+
+@dataclass
+class EdgeConfig:
+    cart_id: str = "cart-1"
+    # Inference pool the cart queries: bilivla/infer/<pool>.
+    pool: str = "default"
+    # Model decision rate, Hz (the paper runs at 2 Hz).
+    step_hz: float = 2.0
+    # Time from request to a valid decision before the supervisor falls back, seconds.
+    decision_deadline_s: float = 0.25
+    jpeg_quality: int = 85
+    # Model versions ("name/version") whose decisions this cart executes; any other version's decision
+    # is invalid (the supervisor falls back). Empty: any version the pool serves.
+    accept_models: list[str] = field(default_factory=list)
+    # Prometheus /metrics port; 0 turns the exporter off.
+    metrics_port: int = 9101
+    metrics_host: str = "127.0.0.1"
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    can: CanConfig = field(default_factory=CanConfig)
+    kinematics: KinematicsConfig = field(default_factory=KinematicsConfig)
+    supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
+    wall_detector: WallDetectorConfig = field(default_factory=WallDetectorConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
+
+    def validate(self) -> None:
+        self.zenoh.validate()
+        self.recorder.validate()
+        require_positive(self, "step_hz", "decision_deadline_s")
+        if self.decision_deadline_s >= 1.0 / self.step_hz:
+            raise ConfigError(
+                f"decision_deadline_s ({self.decision_deadline_s}) must be shorter than a step "
+                f"(1/step_hz = {1.0 / self.step_hz:.3f} s)"
+            )
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"jpeg_quality must be in 1..100, not {self.jpeg_quality}")
+        for ref in self.accept_models:
+            name, _, version = ref.partition("/")
+            if not name or not version or "/" in version:
+                raise ConfigError(f"accept_models entry {ref!r} must be name/version, e.g. 'bilivla/1.2'")

@@ -1,0 +1,51 @@
+"""The edge agent's Prometheus metrics (``bilivla_edge_*``), on an injected ``CollectorRegistry``."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+
+from services.domain import Mode
+from services.metrics import latency_buckets
+
+MODE_VALUES: dict[Mode, int] = {m: i for i, m in enumerate(Mode)}
+
+
+class EdgeMetrics:
+    def __init__(self, registry: CollectorRegistry, deadline_s: float) -> None:
+        self.registry = registry
+        self.decision_latency = Histogram(
+            "bilivla_edge_decision_latency_seconds",
+            "Time from sending an Observation to holding a valid Decision (misses are observed at the deadline).",
+            buckets=latency_buckets(deadline_s),
+            registry=registry,
+        )
+        self.fallbacks = Counter(
+            "bilivla_edge_fallback_total",
+            "Supervisor fallbacks and overrides, by reason.",
+            ["reason"],
+            registry=registry,
+        )
+        self.actions = Counter(
+            "bilivla_edge_actions_total", "Actions sent to the drives, by action.", ["action"], registry=registry
+        )
+        self.frame_age = Gauge(
+            "bilivla_edge_frame_age_seconds", "Age of the frame the last request was built from.", registry=registry
+        )
+        self.mode = Gauge(
+            "bilivla_edge_mode",
+            "Supervisor mode: " + ", ".join(f"{v}={m.value}" for m, v in MODE_VALUES.items()),
+            registry=registry,
+        )
+        self.discarded_replies = Counter(
+            "bilivla_edge_discarded_replies_total",
+            "Replies discarded because they did not echo the outstanding request or were invalid.",
+            ["reason"],
+            registry=registry,
+        )
+        self.clamped = Counter(
+            "bilivla_edge_clamped_commands_total", "Commands clamped by joint or rate limits.", registry=registry
+        )
+        self.can_errors = Counter(
+            "bilivla_edge_can_errors_total", "Errors from the CANopen master (EMCY, send failures).", registry=registry
+        )
+        self.steps = Counter("bilivla_edge_steps_total", "Model decision steps taken.", registry=registry)

@@ -1,0 +1,68 @@
+"""The model server's configuration: ``ServerConfig``, loaded with ``services.config.load``.
+
+The comment above a field is its documentation (``bilivla serve --set key=value`` takes any of them).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from services.config import ConfigError, ZenohConfig, require_positive
+
+
+@dataclass
+class ServerConfig:
+    server_id: str = "server-1"
+    pool: str = "default"
+    # Backend by name: reference (the classical baseline) or qwen-vl (a local Qwen-VL checkpoint).
+    backend: str = "reference"
+    # qwen-vl: the checkpoint directory (safetensors, loaded offline) and an optional LoRA adapter.
+    model: str = ""
+    adapter: str = ""
+    # qwen-vl: "cuda", "cpu" or empty for CUDA when available; dtype empty for bf16 on CUDA, fp32 on CPU.
+    device: str = ""
+    dtype: str = ""
+    # Largest micro-batch the engine hands the backend at once.
+    max_batch_size: int = 8
+    # How long the engine waits to fill a batch once a request is queued, seconds.
+    batch_window_s: float = 0.0
+    # Without a window: how long the engine waits for the carts of the previous batch to resubmit, seconds.
+    cohort_wait_s: float = 0.002
+    # Most requests that may wait (one per cart); past it a request is refused at once as overloaded.
+    max_queue: int = 64
+    # HTTP API and /metrics port; 0 turns HTTP off.
+    http_port: int = 0
+    http_host: str = "127.0.0.1"
+    # Model registry root (versions packed with `bilivla model pack`); empty: no remote model operations.
+    registry: str = ""
+    # Version to serve at start ("name/version" in the registry); empty: the backend/model above.
+    version: str = ""
+    # Synthetic decisions a version serves after loading, before it counts as loaded.
+    warm_up_decisions: int = 3
+    # Bearer token of the HTTP admin routes; empty: read BILIVLA_ADMIN_TOKEN, and if that is unset too
+    # the admin routes answer 503 (never open without a token).
+    admin_token: str = ""
+    # A cart's EdgeState older than this no longer counts when guarding activation, seconds.
+    cart_state_stale_s: float = 2.0
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+
+    def validate(self) -> None:
+        self.zenoh.validate()
+        require_positive(self, "max_batch_size", "max_queue", "warm_up_decisions", "cart_state_stale_s")
+        if self.version and not self.registry:
+            raise ConfigError(f"version = {self.version!r} needs registry = the registry directory")
+        if self.backend in ("qwen-vl", "il-cnn") and not self.model and not self.version:
+            raise ConfigError(f"backend {self.backend!r} needs model = the model directory (--model DIR)")
+
+    def backend_options(self) -> dict[str, object]:
+        """Constructor arguments of the chosen backend."""
+        if self.backend == "il-cnn":
+            return {"model_dir": self.model, "device": self.device or None}
+        if self.backend != "qwen-vl":
+            return {}
+        return {
+            "model_dir": self.model,
+            "adapter_dir": self.adapter or None,
+            "device": self.device or None,
+            "dtype": self.dtype or None,
+        }

@@ -18,7 +18,7 @@ import logging
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,7 +28,8 @@ from google.protobuf.message import DecodeError
 from edge_agent.config import KinematicsConfig
 from protos import pb
 from services import keys
-from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, PB_TO_TARGET
+from services.stats import percentile
+from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, PB_TO_TARGET, is_model_step
 
 log = logging.getLogger(__name__)
 
@@ -53,15 +54,6 @@ def edge_link(token_alive: bool, state_age_s: float | None, state_timeout_s: flo
     if state_age_s > state_timeout_s:
         return EdgeLink(True, f"no EdgeState for {state_age_s:.1f} s (limit {state_timeout_s:.1f} s)")
     return EdgeLink(False, "")
-
-
-def percentile(values: Sequence[float], q: float) -> float | None:
-    """Nearest-rank percentile (q in 0..100); None for no values."""
-    if not values:
-        return None
-    ordered = sorted(values)
-    rank = max(1, min(len(ordered), -(-len(ordered) * q // 100)))  # ceil(n q / 100), in 1..n
-    return ordered[int(rank) - 1]
 
 
 def _name(value: int, table: dict[int, Any]) -> str | None:
@@ -119,27 +111,6 @@ def executed_json(e: pb.ExecutedDecision) -> dict[str, Any]:
         "decision": decision,
         "latency_ms": round(e.decision_latency_s * 1000, 3) if e.decision_latency_s > 0 else None,
     }
-
-
-# Reasons only a model request can end with: the command answering them is that step's.
-REQUEST_FAILURES = frozenset(
-    {
-        pb.FALLBACK_DEADLINE_MISS,
-        pb.FALLBACK_NO_SERVER,
-        pb.FALLBACK_MALFORMED,
-        pb.FALLBACK_STALE,
-        pb.FALLBACK_WRONG_EPOCH,
-        pb.FALLBACK_FORMAT_FAILURE,
-        pb.FALLBACK_SERVER_ERROR,
-        pb.FALLBACK_UNACCEPTED_MODEL,
-    }
-)
-
-
-def is_model_step(e: pb.ExecutedDecision) -> bool:
-    """A command that answered a model request: a decision, a request that took time, or a request
-    that failed at once (no server)."""
-    return e.decision_latency_s > 0 or e.HasField("decision") or e.reason in REQUEST_FAILURES
 
 
 class CartWatch:

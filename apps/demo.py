@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import statistics
 import threading
 import time
 from collections import Counter
@@ -27,7 +26,8 @@ from services.config import ZenohConfig
 from services.domain import ControlCommand, Stage
 from services.operator import CartLink
 from services.processes import ProcessGroup, free_port, wait_port
-from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, STAGE_TO_PB, box_from_pb
+from services.stats import percentile
+from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, STAGE_TO_PB, box_from_pb, is_model_step
 from services.zenoh_session import open_session
 
 log = logging.getLogger("bilivla.demo")
@@ -104,20 +104,12 @@ class _Watcher:
             sub.undeclare()
 
 
-def _is_model_step(e: pb.ExecutedDecision) -> bool:
-    """Whether the command came from a model request (a decision, or a request that took time)."""
-    return e.decision_latency_s > 0 or e.HasField("decision")
-
-
-def _percentile(values: list[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, max(0, round(q / 100 * (len(ordered) - 1))))]
+def _round(value: float | None) -> float | None:
+    return None if value is None else round(value, 2)
 
 
 def _stage_summary(stage: Stage, executed: list[pb.ExecutedDecision], success: bool, fault: str) -> dict[str, Any]:
-    steps = [e for e in executed if _is_model_step(e)]
+    steps = [e for e in executed if is_model_step(e)]
     latencies = [e.decision_latency_s * 1000 for e in steps if e.HasField("decision")]
     fallbacks = Counter(PB_TO_REASON[e.reason].value for e in executed if e.reason in PB_TO_REASON)
     actions = Counter(PB_TO_ACTION[e.executed_action].value for e in executed if e.executed_action in PB_TO_ACTION)
@@ -126,8 +118,8 @@ def _stage_summary(stage: Stage, executed: list[pb.ExecutedDecision], success: b
         "title": stage.label,
         "success": success,
         "steps": len(steps),
-        "latency_ms_p50": round(statistics.median(latencies), 2) if latencies else None,
-        "latency_ms_p99": round(_percentile(latencies, 99), 2) if latencies else None,
+        "latency_ms_p50": _round(percentile(latencies, 50)),
+        "latency_ms_p99": _round(percentile(latencies, 99)),
         "fallbacks": dict(fallbacks),
         "actions": dict(actions),
         "fault": fault,
@@ -263,7 +255,7 @@ def _run_stage(link: CartLink, watcher: _Watcher, stage: Stage, options: DemoOpt
     while True:
         with watcher.lock:
             truth = watcher.latest_truth
-            steps = sum(1 for e in watcher.executed[start:] if _is_model_step(e))
+            steps = sum(1 for e in watcher.executed[start:] if is_model_step(e))
             if len(watcher.executed) != seen:
                 seen = len(watcher.executed)
                 last_progress = time.monotonic()
@@ -291,7 +283,7 @@ def write_gif(path: Path, executed: list[pb.ExecutedDecision], frames: dict[int,
     images = []
     for e in executed:
         jpeg = frames.get(e.seq)
-        if jpeg is None or not _is_model_step(e):
+        if jpeg is None or not is_model_step(e):
             continue
         image = decode_jpeg(jpeg)
         decision = e.decision if e.HasField("decision") else None

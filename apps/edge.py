@@ -23,7 +23,7 @@ from edge_agent.metrics import MODE_VALUES, EdgeMetrics
 from edge_agent.motors import CanopenMotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord
 from edge_agent.supervisor import Supervisor
-from edge_agent.telemetry import MetricsSubscriber
+from edge_agent.telemetry import MetricsSubscriber, ZenohTelemetry
 from protos import pb
 from services import keys
 from services.metrics import serve_metrics
@@ -124,6 +124,9 @@ def build_edge(
     # The mode gauge follows every transition, not only those that command the drives.
     supervisor.add_listener(lambda t: metrics.mode.set(MODE_VALUES[t.after.mode]))
     agent = EdgeAgent(config, session, camera, motors, supervisor, subs)
+    telemetry = ZenohTelemetry(session, config.cart_id)
+    telemetry.attach(agent)
+    closers.append(telemetry.close)
     return EdgeProcess(agent, registry, closers, sim_cart, sim_camera)
 
 

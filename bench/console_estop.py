@@ -37,12 +37,12 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from apps.cart_watch import percentile  # noqa: E402
 from apps.demo import SIM_CAN_ARGS  # noqa: E402
 from protos import pb  # noqa: E402
 from services import keys  # noqa: E402
 from services.config import ZenohConfig  # noqa: E402
 from services.processes import ProcessGroup, free_port, wait_port  # noqa: E402
+from services.stats import percentile  # noqa: E402
 from services.zenoh_session import open_session  # noqa: E402
 
 CHROMIUM = os.environ.get("BILIVLA_CHROMIUM", "/usr/bin/chromium")

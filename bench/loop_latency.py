@@ -184,6 +184,7 @@ def contact_frame(seed: int = 0) -> np.ndarray:
 def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz: float) -> Any:
     from edge_agent.agent import EdgeAgent
     from edge_agent.supervisor import Supervisor
+    from edge_agent.telemetry import ZenohTelemetry
     from services.processes import free_port
     from services.zenoh_session import client_config, open_session, router_config
     from tests.sim_harness import ScriptedServer
@@ -213,10 +214,13 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
     cart.start()
     session = open_session(config.zenoh)
     agent = EdgeAgent(config, session, camera, CanopenMotorBus(config.can), Supervisor.from_config(config))
+    telemetry = ZenohTelemetry(session, config.cart_id)  # as the edge process publishes
+    telemetry.attach(agent)
     agent.start()
 
     def close() -> None:
         agent.close()
+        telemetry.close()
         session.close()
         cart.stop()
         server.close()

@@ -10,7 +10,9 @@ Three sources of events reach the supervisor, each on its own thread:
 
 ``_act`` is the only place that turns an event into motion: it holds one lock around "supervisor
 decides" and "drives receive", so commands reach the bus in the order the supervisor produced them.
-Metrics, telemetry and the recorder subscribe to ``StepRecord``s; nothing of theirs is in the loop.
+Metrics, telemetry (``edge_agent.telemetry.ZenohTelemetry``: EdgeState, ExecutedDecision, the camera
+preview) and the recorder subscribe to ``StepRecord``s and to the wire messages the agent states; the
+loop publishes nothing itself.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from edge_agent.camera import CameraSource, CameraStaleError, Frame
 from edge_agent.config import EdgeConfig
 from edge_agent.inference import InferenceClient, InferenceResult
 from edge_agent.motors import MotorBus, MotorError
-from edge_agent.records import EdgeSubscriber, StepRecord
+from edge_agent.records import EdgeSubscriber, StepRecord, StepSource
 from edge_agent.supervisor import (
     CameraStale,
     Command,
@@ -43,7 +45,7 @@ from edge_agent.supervisor import (
     Supervisor,
     WallContactChanged,
 )
-from edge_agent.telemetry import edge_state_message, executed_message
+from edge_agent.telemetry import edge_state_message
 from edge_agent.wall_contact import WallContactDetector
 from protos import pb
 from services import keys
@@ -75,9 +77,9 @@ class EdgeAgent:
         self.motors = motors
         self.supervisor = supervisor
         self.subscribers: list[EdgeSubscriber] = list(subscribers or [])
-        # Flight recorder hook: every wire message the edge builds or receives (Observation as sent,
-        # EdgeState, StageCommand, Control) is handed to these, never mutated afterwards. They must
-        # return at once (the recorder only enqueues); an exception is logged, never raised.
+        # Every wire message the edge builds or receives (Observation as sent, EdgeState, StageCommand,
+        # Control) is handed to these (telemetry, the flight recorder), never mutated afterwards. They
+        # must return at once (publish or enqueue); an exception is logged, never raised.
         self.message_listeners: list[Callable[[Message], None]] = []
         self.wall_detector = (
             wall_detector
@@ -91,9 +93,6 @@ class EdgeAgent:
         self._instruction = ""
         self._client: InferenceClient | None = None
         self._decl: list[object] = []
-        self._state_pub: zenoh.Publisher | None = None
-        self._executed_pub: zenoh.Publisher | None = None
-        self._camera_pub: zenoh.Publisher | None = None
         self.steps = 0
         self.model: pb.ModelRef = pb.ModelRef()
 
@@ -104,18 +103,13 @@ class EdgeAgent:
         self.motors.enable()
         # The supervisor's set-point starts where the drives really are, so the first command is
         # rate-limited from the true position (autonomy is refused until this is known).
-        self._act(PositionSynced(self.motors.actual_joints()), "drive")
+        self._act(PositionSynced(self.motors.actual_joints()), StepSource.DRIVE)
         self.motors.add_fault_listener(self._on_drive_fault)
         self.camera.add_listener(self._on_frame)
         self.camera.start()
         # Nothing is offered to operators before the camera delivers: autonomy must never start blind.
         self.camera.wait_first_frame(self.config.camera.first_frame_timeout_s)
         self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s, cfg.accept_models)
-        self._state_pub = self.session.declare_publisher(keys.state(cfg.cart_id))
-        self._executed_pub = self.session.declare_publisher(keys.executed(cfg.cart_id))
-        self._camera_pub = self.session.declare_publisher(
-            keys.camera(cfg.cart_id), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW
-        )
         self._decl += [
             self.session.declare_subscriber(keys.stage(cfg.cart_id), self._on_stage),
             self.session.declare_subscriber(keys.control(cfg.cart_id), self._on_control),
@@ -150,7 +144,7 @@ class EdgeAgent:
     def _act(
         self,
         event: Event,
-        source: str,
+        source: StepSource,
         result: InferenceResult | None = None,
         frame: Frame | None = None,
         jpeg: bytes | None = None,
@@ -171,7 +165,16 @@ class EdgeAgent:
                 state = self.supervisor.state
         if command is not None:
             step = StepRecord(
-                source, state.epoch, max(0, state.last_seq), state.stage, command, sent, event, result, frame, jpeg
+                source=source,
+                epoch=state.epoch,
+                seq=max(0, state.last_seq),
+                stage=state.stage,
+                command=command,
+                sent_mono=sent,
+                event=event,
+                result=result,
+                frame=frame,
+                jpeg=jpeg,
             )
             self._notify(step)
         self._publish_state()
@@ -186,7 +189,7 @@ class EdgeAgent:
             self.motors.enable()
         except MotorError as exc:
             log.error("drives could not be enabled: %s", exc)
-            threading.Thread(target=self._act, args=(DriveFault(str(exc)), "drive"), daemon=True).start()
+            threading.Thread(target=self._act, args=(DriveFault(str(exc)), StepSource.DRIVE), daemon=True).start()
 
     def _execute(self, command: Command) -> None:
         try:
@@ -199,10 +202,10 @@ class EdgeAgent:
         except MotorError as exc:
             log.error("drives refused a command: %s", exc)
             # Report it to the supervisor outside the lock holder's call chain: it latches a fault.
-            threading.Thread(target=self._act, args=(DriveFault(str(exc)), "drive"), daemon=True).start()
+            threading.Thread(target=self._act, args=(DriveFault(str(exc)), StepSource.DRIVE), daemon=True).start()
 
     def _on_drive_fault(self, fault: Exception) -> None:
-        self._act(DriveFault(str(fault)), "drive")
+        self._act(DriveFault(str(fault)), StepSource.DRIVE)
 
     def _on_frame(self, frame: Frame) -> None:
         if self.wall_detector is None:
@@ -210,7 +213,7 @@ class EdgeAgent:
         contact = bool(self.wall_detector(frame.image))
         if contact != self._wall_contact:
             self._wall_contact = contact
-            self._act(WallContactChanged(contact), "wall_contact", frame=frame)
+            self._act(WallContactChanged(contact), StepSource.WALL_CONTACT, frame=frame)
 
     def _on_stage(self, sample: zenoh.Sample) -> None:
         message = _parse(pb.StageCommand, sample)
@@ -222,7 +225,7 @@ class EdgeAgent:
             return
         self._instruction = message.instruction or stage.instruction
         log.info("stage %s from %s", stage.label, message.operator_id or "an operator")
-        self._act(StageChanged(stage), "operator")
+        self._act(StageChanged(stage), StepSource.OPERATOR)
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         message = _parse(pb.Control, sample)
@@ -233,7 +236,7 @@ class EdgeAgent:
             log.warning("ignored a Control message that does not parse or names no known command")
             return
         log.info("control %s from %s", command.value, message.operator_id or "an operator")
-        self._act(Control(command), "operator")
+        self._act(Control(command), StepSource.OPERATOR)
 
     # ---------------------------------------------------------------- the loop
     def _run(self) -> None:
@@ -244,7 +247,7 @@ class EdgeAgent:
                 self._step()
             except Exception:  # never let the loop die silently: hold and latch a fault
                 log.exception("edge step failed")
-                self._act(DriveFault("edge loop error: see the edge log"), "step")
+                self._act(DriveFault("edge loop error: see the edge log"), StepSource.STEP)
             next_t += period
             delay = next_t - time.monotonic()
             if delay > 0:
@@ -264,7 +267,7 @@ class EdgeAgent:
             frame = self.camera.read_latest(self.config.camera.max_frame_age_s)
         except CameraStaleError as exc:
             log.error("camera stale: %s", exc)
-            self._act(CameraStale(), "step")
+            self._act(CameraStale(), StepSource.STEP)
             return
         jpeg = encode_jpeg(frame.image, self.config.jpeg_quality)
         stage = state.stage
@@ -281,8 +284,6 @@ class EdgeAgent:
             height=frame.image.shape[0],
         )
         observation.joints.CopyFrom(joints_to_pb(self._actual_joints()))
-        if self._camera_pub is not None:
-            self._camera_pub.put(jpeg, attachment=str(seq).encode())
         assert self._client is not None
         result = self._client.request(observation)
         self._tell(observation)  # as sent (request() sets deadline_s); not touched after this
@@ -294,7 +295,7 @@ class EdgeAgent:
         else:
             assert result.failure is not None
             event = RequestFailed(epoch, seq, result.failure)
-        self._act(event, "step", result=result, frame=frame, jpeg=jpeg)
+        self._act(event, StepSource.STEP, result=result, frame=frame, jpeg=jpeg)
 
     # ---------------------------------------------------------------- telemetry
     def _notify(self, record: StepRecord) -> None:
@@ -303,8 +304,6 @@ class EdgeAgent:
                 subscriber.on_step(record)
             except Exception:
                 log.exception("subscriber %s failed", type(subscriber).__name__)
-        if self._executed_pub is not None:
-            self._executed_pub.put(executed_message(self.config.cart_id, record).SerializeToString())
 
     def _actual_joints(self) -> Joints:
         try:
@@ -324,12 +323,8 @@ class EdgeAgent:
         )
 
     def _publish_state(self) -> None:
-        if self._state_pub is None and not self.message_listeners:
-            return
-        state = self.edge_state()
-        self._tell(state)
-        if self._state_pub is not None:
-            self._state_pub.put(state.SerializeToString())
+        if self.message_listeners:
+            self._tell(self.edge_state())
 
     def _tell(self, message: Message) -> None:
         """Hand a wire message to the message listeners (the flight recorder)."""

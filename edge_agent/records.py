@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import enum
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
+
+from google.protobuf.message import Message
 
 from edge_agent.camera import Frame
 from edge_agent.inference import InferenceResult
@@ -11,11 +15,20 @@ from edge_agent.supervisor import Command, Event
 from services.domain import Stage
 
 
-@dataclass(slots=True)
+class StepSource(enum.StrEnum):
+    """Where the event behind a command came from."""
+
+    STEP = "step"  # the step loop: a model decision or a failed request, a stale camera
+    WALL_CONTACT = "wall_contact"  # the camera thread's local wall-contact detector
+    OPERATOR = "operator"  # a StageCommand or Control
+    DRIVE = "drive"  # the CANopen master: a drive fault, the drives' position
+
+
+@dataclass(slots=True, kw_only=True)
 class StepRecord:
     """One command the edge executed (or held), with what led to it."""
 
-    source: str  # "step" (a model step), "wall_contact", "operator", "drive"
+    source: StepSource
     epoch: int
     seq: int
     stage: Stage | None
@@ -30,3 +43,10 @@ class StepRecord:
 class EdgeSubscriber(Protocol):
     def on_step(self, record: StepRecord) -> None:
         """Called after every command, outside the supervisor's lock; must not block for long."""
+
+
+class EdgeSubscriberHost(Protocol):
+    """What subscribers attach to (the edge agent): its step subscribers and its wire-message listeners."""
+
+    subscribers: list[EdgeSubscriber]
+    message_listeners: list[Callable[[Message], None]]

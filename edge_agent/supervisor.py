@@ -64,25 +64,8 @@ from services.domain import Action, Box, ControlCommand, FallbackReason, Joints,
 
 log = logging.getLogger(__name__)
 
-MOVING_MODES: frozenset[Mode] = frozenset({Mode.AUTONOMOUS, Mode.FALLBACK})
-"""The only modes in which an event may produce ``MOVE``."""
-
 # Float sums of equal steps (0.4 × 5 = 2.0000000000000004) must not exhaust a bound they meet exactly.
 _RETREAT_TOLERANCE_RAD = 1e-9
-
-# What a RequestFailed reports; another reason is treated the same way (a bounded retreat).
-REQUEST_FAILURE_REASONS: frozenset[FallbackReason] = frozenset(
-    {
-        FallbackReason.DEADLINE_MISS,
-        FallbackReason.NO_SERVER,
-        FallbackReason.MALFORMED,
-        FallbackReason.STALE,
-        FallbackReason.WRONG_EPOCH,
-        FallbackReason.FORMAT_FAILURE,
-        FallbackReason.SERVER_ERROR,
-        FallbackReason.UNACCEPTED_MODEL,
-    }
-)
 
 
 # --- settings ---------------------------------------------------------------------------------------
@@ -298,7 +281,7 @@ class CommandKind(enum.StrEnum):
     QUICK_STOP = "quick_stop"  # the drives' quick stop
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Command:
     """What the drives must do, and why: the record of what was actually sent.
 
@@ -329,13 +312,13 @@ def transition(
         case StageChanged(stage=stage):
             return (state, None) if stage is state.stage else (_invalidate(state, stage=stage), None)
         case BeginStep():
-            if state.mode not in MOVING_MODES:
+            if not state.mode.moves:
                 return state, None
             return replace(state, outstanding=(state.epoch, state.next_seq), next_seq=state.next_seq + 1), None
         case DecisionArrived():
             return _on_decision(state, event, settings)
         case RequestFailed(epoch=epoch, seq=seq, reason=reason):
-            if state.mode not in MOVING_MODES or state.outstanding != (epoch, seq):
+            if not state.mode.moves or state.outstanding != (epoch, seq):
                 return _count(state, discarded=1), None
             return _retreat(replace(state, outstanding=None), reason, settings)
         case WallContactChanged(in_contact=in_contact):
@@ -368,7 +351,7 @@ def _on_control(state: SupervisorState, command: ControlCommand) -> tuple[Superv
         after = _invalidate(state, mode=Mode.ESTOP, refused="")
         return after, _hold(after, CommandKind.QUICK_STOP, None)
     if command is ControlCommand.PAUSE:
-        if mode in MOVING_MODES:
+        if mode.moves:
             after = _invalidate(state, mode=Mode.PAUSED, refused="")
             return after, _hold(after, CommandKind.HOLD, None)
         return _refuse(state, f"pause ignored: {_why_still(state)}")
@@ -411,7 +394,7 @@ def _on_control(state: SupervisorState, command: ControlCommand) -> tuple[Superv
 def _on_decision(
     state: SupervisorState, decision: DecisionArrived, settings: SupervisorSettings
 ) -> tuple[SupervisorState, Command | None]:
-    if state.mode not in MOVING_MODES or state.outstanding != (decision.epoch, decision.seq):
+    if not state.mode.moves or state.outstanding != (decision.epoch, decision.seq):
         return _count(state, discarded=1), None
     state = replace(state, outstanding=None)  # consumed: a duplicate reply is discarded
     if not decision.box.is_valid():
@@ -424,11 +407,27 @@ def _on_decision(
     after = replace(state, mode=Mode.AUTONOMOUS, fallback_steps=0, fallback_retreat_rad=0.0)
     if decision.action is Action.STOP:
         after = _count(after, executed=1)
-        return after, Command(CommandKind.HOLD, Action.STOP, after.setpoint, after.setpoint, False, None, after.mode)
+        return after, Command(
+            kind=CommandKind.HOLD,
+            action=Action.STOP,
+            target=after.setpoint,
+            requested=after.setpoint,
+            clamped=False,
+            reason=None,
+            mode=after.mode,
+        )
     requested = state.setpoint + delta(decision.action, settings.kinematics)
     target, clamped = clamp(state.setpoint, requested, settings.kinematics)
     after = _count(replace(after, setpoint=target), executed=1, clamped=int(clamped))
-    return after, Command(CommandKind.MOVE, decision.action, target, requested, clamped, None, after.mode)
+    return after, Command(
+        kind=CommandKind.MOVE,
+        action=decision.action,
+        target=target,
+        requested=requested,
+        clamped=clamped,
+        reason=None,
+        mode=after.mode,
+    )
 
 
 def _on_wall_contact(
@@ -440,7 +439,7 @@ def _on_wall_contact(
         # Not a change: the retreat for this contact was already taken, and every decision while it
         # lasts is replaced by another (bounded) retreat.
         return state, None
-    if state.mode not in MOVING_MODES:
+    if not state.mode.moves:
         return _invalidate(state, wall_contact=True), None
     # The retreat (or the exhaustion fault) bumps the epoch: the reply in flight can never execute.
     return _retreat(replace(state, wall_contact=True), FallbackReason.WALL_CONTACT_LOCAL, settings)
@@ -478,12 +477,20 @@ def _retreat(
         retreats=1,
         clamped=int(clamped),
     )
-    return after, Command(CommandKind.MOVE, Action.BACKWARD, target, requested, clamped, reason, after.mode)
+    return after, Command(
+        kind=CommandKind.MOVE,
+        action=Action.BACKWARD,
+        target=target,
+        requested=requested,
+        clamped=clamped,
+        reason=reason,
+        mode=after.mode,
+    )
 
 
 def _exhausted_message(state: SupervisorState, reason: FallbackReason, settings: SupervisorSettings) -> str:
     bounds = settings.supervisor
-    if reason in REQUEST_FAILURE_REASONS:
+    if reason.is_request_failure:
         check = "check the model server"
     elif reason in (FallbackReason.WALL_CONTACT_MODEL, FallbackReason.WALL_CONTACT_LOCAL):
         check = "check the endoscope's position against the wall"
@@ -516,7 +523,15 @@ def _invalidate(state: SupervisorState, **changes: object) -> SupervisorState:
 
 
 def _hold(state: SupervisorState, kind: CommandKind, reason: FallbackReason | None) -> Command:
-    return Command(kind, None, state.setpoint, state.setpoint, False, reason, state.mode)
+    return Command(
+        kind=kind,
+        action=None,
+        target=state.setpoint,
+        requested=state.setpoint,
+        clamped=False,
+        reason=reason,
+        mode=state.mode,
+    )
 
 
 def _refuse(state: SupervisorState, why: str) -> tuple[SupervisorState, None]:

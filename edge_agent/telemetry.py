@@ -1,13 +1,19 @@
-"""Edge → all telemetry: EdgeState and ExecutedDecision messages, and the metrics subscriber."""
+"""Edge → all telemetry: EdgeState and ExecutedDecision messages, and the subscribers that carry them
+out of the loop (Zenoh for operators and servers, Prometheus for dashboards). The loop itself
+publishes nothing: it hands its steps and wire messages to these, as openpi's runtime does."""
 
 from __future__ import annotations
 
 import time
 
+import zenoh
+from google.protobuf.message import Message
+
 from edge_agent.metrics import EdgeMetrics
-from edge_agent.records import StepRecord
+from edge_agent.records import EdgeSubscriberHost, StepRecord
 from edge_agent.supervisor import CommandKind, SupervisorState
 from protos import pb
+from services import keys
 from services.domain import Joints
 from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
 
@@ -81,3 +87,35 @@ class MetricsSubscriber:
                 m.discarded_replies.labels(reason=reason.value).inc(count)
         if record.frame is not None:
             m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))
+
+
+class ZenohTelemetry:
+    """Publishes what the edge does for everyone watching the cart: an ExecutedDecision after every
+    command (``bilivla/cart/<c>/executed``), every EdgeState the agent states (``…/state``), and the JPEG
+    each request was built from as the camera preview (``…/camera``, dropped when congested, the seq as
+    attachment). Subscribe it with ``attach(agent)`` before ``agent.start()``."""
+
+    def __init__(self, session: zenoh.Session, cart_id: str) -> None:
+        self.cart_id = cart_id
+        self._state = session.declare_publisher(keys.state(cart_id))
+        self._executed = session.declare_publisher(keys.executed(cart_id))
+        self._camera = session.declare_publisher(
+            keys.camera(cart_id), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW
+        )
+
+    def attach(self, agent: EdgeSubscriberHost) -> None:
+        agent.subscribers.append(self)
+        agent.message_listeners.append(self.on_message)
+
+    def on_step(self, record: StepRecord) -> None:
+        self._executed.put(executed_message(self.cart_id, record).SerializeToString())
+
+    def on_message(self, message: Message) -> None:
+        if isinstance(message, pb.EdgeState):
+            self._state.put(message.SerializeToString())
+        elif isinstance(message, pb.Observation):
+            self._camera.put(message.jpeg, attachment=str(message.seq).encode())
+
+    def close(self) -> None:
+        for publisher in (self._state, self._executed, self._camera):
+            publisher.undeclare()

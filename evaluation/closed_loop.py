@@ -69,6 +69,8 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 from services.domain import Stage
+from services.stats import percentile
+from services.wire import is_model_step
 
 if TYPE_CHECKING:
     import zenoh
@@ -188,17 +190,6 @@ class ClosedLoopResult:
         fields = dict(data)
         fields["records"] = [TrialRecord.from_json(r) for r in data["records"]]
         return cls(**fields)
-
-
-def percentile(values: Sequence[float], q: float) -> float | None:
-    """The ``q``-th percentile with linear interpolation between order statistics (numpy's default)."""
-    if not values:
-        return None
-    ordered = sorted(values)
-    position = (len(ordered) - 1) * q / 100.0
-    low = math.floor(position)
-    high = min(low + 1, len(ordered) - 1)
-    return ordered[low] + (ordered[high] - ordered[low]) * (position - low)
 
 
 def trial_start_seed(seed: int, task: Stage, trial: int) -> int:
@@ -401,11 +392,6 @@ class _TrialWatcher:
             sub.undeclare()
 
 
-def _is_model_step(e: Any) -> bool:
-    """A command that answered a model request (as ``apps.demo`` counts steps)."""
-    return bool(e.decision_latency_s > 0 or e.HasField("decision"))
-
-
 def _run_trial(
     session: zenoh.Session,
     procs: ProcessGroup,
@@ -495,7 +481,7 @@ class SuccessJudge:
         from protos import pb
 
         for e in executed[self._seen_executed :]:
-            if _is_model_step(e):
+            if is_model_step(e):
                 self.model_steps.append(e)
                 self._actions[e.seq] = e.executed_action
                 for t in self._truths.get(e.seq, []):
@@ -541,8 +527,8 @@ def _operate(
 ) -> _Outcome:
     """The operator's side of one trial (module docstring); returns how it ended."""
     from protos import pb
-    from services.domain import ControlCommand
-    from services.wire import STAGE_TO_PB
+    from services.domain import ControlCommand, Mode
+    from services.wire import PB_TO_MODE, STAGE_TO_PB
 
     began = time.monotonic()
     end = began + plan.trial_timeout_s
@@ -560,7 +546,7 @@ def _operate(
     if link.wait_for(lambda s: s.stage == wanted, 10.0) is None:
         return _Outcome(False, f"start: the edge did not confirm stage {spec.stage.label}", True, startup_s)
     link.send_control(ControlCommand.ENABLE, f"eval {spec.stage.value} trial {spec.trial}")
-    if link.wait_for(lambda s: s.mode in (pb.MODE_AUTONOMOUS, pb.MODE_FALLBACK), 10.0) is None:
+    if link.wait_for(lambda s: PB_TO_MODE.get(s.mode, Mode.IDLE).moves, 10.0) is None:
         state = link.state
         why = state.fault if state is not None and state.fault else "no autonomous mode within 10 s"
         return _Outcome(False, f"start: enable refused ({why})", True, startup_s)
@@ -612,7 +598,7 @@ def _operate(
             with watcher.changed:
                 watcher.changed.wait_for(lambda: len(watcher.truths) > before, 2.0)
                 last = outcome.last_seq
-                beyond = any(_is_model_step(e) and last is not None and e.seq > last for e in watcher.executed)
+                beyond = any(is_model_step(e) and last is not None and e.seq > last for e in watcher.executed)
                 if not beyond and judge.feed(watcher.executed, watcher.truths):
                     outcome = _Outcome(True, "success", startup_s=startup_s, last_seq=last)
     return outcome
@@ -625,7 +611,7 @@ def _record(spec: _TrialSpec, outcome: _Outcome, executed: list[Any], truths: li
     if outcome.last_seq is not None:
         # What the edge did after the trial ended (before the pause reached it) is not the trial's.
         executed = [e for e in executed if e.seq <= outcome.last_seq]
-    model_steps = [e for e in executed if _is_model_step(e)]
+    model_steps = [e for e in executed if is_model_step(e)]
     fallbacks = Counter(PB_TO_REASON[e.reason].value for e in executed if e.reason in PB_TO_REASON)
     actions = Counter(PB_TO_ACTION[e.executed_action].value for e in executed if e.executed_action in PB_TO_ACTION)
     latencies = [e.decision_latency_s * 1000.0 for e in model_steps if e.HasField("decision")]

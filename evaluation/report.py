@@ -404,7 +404,7 @@ def plot_latency(result: ClosedLoopResult, path: Path) -> None:
         bins = [top * i / 40 for i in range(41)]
         ax.hist([vs for _, vs in series], bins=bins, stacked=True, label=[name for name, _ in series])
     ax.axvline(deadline_ms, color="tab:red", linestyle="--", label=f"deadline {deadline_ms:.0f} ms")
-    from evaluation.closed_loop import percentile
+    from services.stats import percentile
 
     for q, style in ((50, ":"), (99, "-.")):
         value = percentile(values, q)

@@ -20,6 +20,7 @@ are sent; its results are only compared (``ShadowTally``), never returned.
 
 from __future__ import annotations
 
+import enum
 import logging
 import threading
 import time
@@ -37,6 +38,19 @@ from services.wire import PB_TO_STAGE, TARGET_TO_PB, action_to_pb, box_to_pb
 log = logging.getLogger(__name__)
 
 ReplyFn = Callable[[pb.Decision], None]
+
+
+class Outcome(enum.StrEnum):
+    """How the engine answered a request: the ``outcome`` label of ``bilivla_server_requests_total``."""
+
+    OK = "ok"
+    FORMAT_FAILURE = "format_failure"
+    DEADLINE_EXCEEDED = "deadline_exceeded"  # expired before any compute was spent on it
+    SUPERSEDED = "superseded"  # a newer frame of the same cart replaced it in the queue
+    OVERLOADED = "overloaded"
+    CANCELLED = "cancelled"  # the server stopped
+    BAD_REQUEST = "bad_request"
+    ERROR = "error"  # the backend failed
 
 
 @dataclass(slots=True)
@@ -140,7 +154,7 @@ class Engine:
             self._waiting.clear()
             self._cond.notify_all()
         for item in cancelled:
-            self._answer(item, pb.DECISION_SERVER_ERROR, "server shutting down", "cancelled")
+            self._answer(item, pb.DECISION_SERVER_ERROR, "server shutting down", Outcome.CANCELLED)
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
@@ -154,16 +168,16 @@ class Engine:
         refused = superseded = None
         with self._cond:
             if self._stopping:
-                refused = (item, "server shutting down", "cancelled")
+                refused = (item, "server shutting down", Outcome.CANCELLED)
             else:
                 superseded = self._waiting.pop(observation.cart_id, None)
                 if superseded is None and len(self._waiting) >= self.max_queue:
-                    refused = (item, f"server overloaded: {self.max_queue} requests already queued", "overloaded")
+                    refused = (item, f"server overloaded: {self.max_queue} requests already queued", Outcome.OVERLOADED)
                 else:
                     self._waiting[observation.cart_id] = item
                     self._cond.notify()
         if superseded is not None:
-            self._answer(superseded, pb.DECISION_DEADLINE_EXCEEDED, "superseded by a newer frame", "superseded")
+            self._answer(superseded, pb.DECISION_DEADLINE_EXCEEDED, "superseded by a newer frame", Outcome.SUPERSEDED)
         if refused is not None:
             self._answer(refused[0], pb.DECISION_SERVER_ERROR, refused[1], refused[2])
 
@@ -224,17 +238,17 @@ class Engine:
         for item in batch:
             if start >= item.deadline:
                 self._answer(
-                    item, pb.DECISION_DEADLINE_EXCEEDED, "deadline passed before inference", "deadline_exceeded"
+                    item, pb.DECISION_DEADLINE_EXCEEDED, "deadline passed before inference", Outcome.DEADLINE_EXCEEDED
                 )
                 continue
             stage = PB_TO_STAGE.get(item.observation.stage)
             if stage is None:
-                self._answer(item, pb.DECISION_SERVER_ERROR, "observation has no known stage", "bad_request")
+                self._answer(item, pb.DECISION_SERVER_ERROR, "observation has no known stage", Outcome.BAD_REQUEST)
                 continue
             try:
                 image = decode_jpeg(item.observation.jpeg)
             except CodecError as exc:
-                self._answer(item, pb.DECISION_SERVER_ERROR, str(exc), "bad_request")
+                self._answer(item, pb.DECISION_SERVER_ERROR, str(exc), Outcome.BAD_REQUEST)
                 continue
             live.append((item, BackendRequest(image, Stage(stage), item.observation.instruction)))
         if not live:
@@ -245,7 +259,7 @@ class Engine:
         except Exception as exc:  # the backend cannot serve: every request gets an explicit error
             log.exception("backend %s failed on a batch of %d", backend.name, len(live))
             for item, _ in live:
-                self._answer(item, pb.DECISION_SERVER_ERROR, f"backend error: {exc}", "error")
+                self._answer(item, pb.DECISION_SERVER_ERROR, f"backend error: {exc}", Outcome.ERROR)
             return
         done = time.monotonic()
         self.metrics.inference_time.observe(done - preprocessed)
@@ -301,7 +315,7 @@ class Engine:
             model=pb.ModelRef(name=model.name, version=model.version, digest=model.digest),
         )
 
-    def _answer(self, item: _Pending, status: pb.DecisionStatus, error: str, outcome: str) -> None:
+    def _answer(self, item: _Pending, status: pb.DecisionStatus, error: str, outcome: Outcome) -> None:
         decision = self._decision(item)
         decision.status = status
         decision.error = error
@@ -318,18 +332,18 @@ class Engine:
             decision.target = TARGET_TO_PB[result.target]
             decision.bbox.CopyFrom(box_to_pb(result.box))
             decision.action = action_to_pb(result.action)
-            outcome = "ok"
+            outcome = Outcome.OK
         else:
             decision.status = pb.DECISION_FORMAT_FAILURE
             decision.error = result.error or "model output did not parse under the decision schema"
-            outcome = "format_failure"
+            outcome = Outcome.FORMAT_FAILURE
             self.metrics.format_failures.inc()
         timings.total_s = time.monotonic() - item.received
         decision.timings.CopyFrom(timings)
         self._send(item, decision, outcome)
 
-    def _send(self, item: _Pending, decision: pb.Decision, outcome: str) -> None:
-        self.metrics.requests.labels(outcome=outcome).inc()
+    def _send(self, item: _Pending, decision: pb.Decision, outcome: Outcome) -> None:
+        self.metrics.requests.labels(outcome=outcome.value).inc()
         self.metrics.e2e_latency.observe(time.monotonic() - item.received)
         if decision.timings.queue_s:
             self.metrics.queue_time.observe(decision.timings.queue_s)

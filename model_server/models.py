@@ -37,11 +37,10 @@ from model_server.engine import Engine
 from model_server.registry import Manifest, Registry, RegistryError, backend_options, verify
 from protos import pb
 from services import keys
+from services.domain import Mode
+from services.wire import PB_TO_MODE
 
 log = logging.getLogger(__name__)
-
-# A cart in these modes may move on the next decision: swapping the model under it needs force.
-MOVING_MODES = (pb.MODE_AUTONOMOUS, pb.MODE_FALLBACK)
 
 
 class AdminError(RuntimeError):
@@ -100,13 +99,14 @@ class _Loaded:
     load_s: float
 
 
-class CartWatch:
-    """The last EdgeState of every cart, to know which carts are moving under the model."""
+class MovingCarts:
+    """The last EdgeState of every cart, to know which carts are moving under the model (swapping the
+    model under a moving cart needs force)."""
 
     def __init__(self, session: zenoh.Session, stale_s: float = 2.0) -> None:
         self.stale_s = stale_s
         self._lock = threading.Lock()
-        self._carts: dict[str, tuple[int, float]] = {}
+        self._carts: dict[str, tuple[Mode, float]] = {}
         self._subscriber = session.declare_subscriber(keys.ALL_CART_STATES, self._on_state)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
@@ -115,13 +115,13 @@ class CartWatch:
         except Exception:
             return
         with self._lock:
-            self._carts[state.cart_id] = (state.mode, time.monotonic())
+            self._carts[state.cart_id] = (PB_TO_MODE.get(state.mode, Mode.IDLE), time.monotonic())
 
     def moving(self) -> list[str]:
         """Carts whose last state, at most ``stale_s`` old, is autonomous or fallback."""
         now = time.monotonic()
         with self._lock:
-            return sorted(c for c, (mode, t) in self._carts.items() if mode in MOVING_MODES and now - t <= self.stale_s)
+            return sorted(c for c, (mode, t) in self._carts.items() if mode.moves and now - t <= self.stale_s)
 
     def close(self) -> None:
         self._subscriber.undeclare()
@@ -137,7 +137,7 @@ class ModelHost:
         device: str | None = None,
         dtype: str | None = None,
         warm_up: int = 3,
-        carts: CartWatch | None = None,
+        carts: MovingCarts | None = None,
     ) -> None:
         self.engine = engine
         self.registry = registry

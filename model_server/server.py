@@ -26,7 +26,7 @@ from model_server.engine import Engine
 from model_server.http_admin import add_admin_routes
 from model_server.http_api import create_app
 from model_server.metrics import ServerMetrics
-from model_server.models import CartWatch, ModelHost, open_version
+from model_server.models import ModelHost, MovingCarts, open_version
 from model_server.registry import Registry
 from model_server.zenoh_frontend import ZenohFrontend
 from services.zenoh_session import open_session
@@ -69,7 +69,7 @@ class ModelServer:
         self._session: zenoh.Session | None = None
         self._frontend: ZenohFrontend | None = None
         self._admin: AdminFrontend | None = None
-        self._carts: CartWatch | None = None
+        self._carts: MovingCarts | None = None
         self._http: HttpServer | None = None
 
     def start(self) -> None:
@@ -89,7 +89,7 @@ class ModelServer:
             log.info("backend %s loaded and warmed up in %.2f s", self.backend.name, self.warm_up_s)
             self.engine.start()
             self._session = open_session(self.config.zenoh)
-            self._carts = self.host.carts = CartWatch(self._session, self.config.cart_state_stale_s)
+            self._carts = self.host.carts = MovingCarts(self._session, self.config.cart_state_stale_s)
             self._admin = AdminFrontend(self._session, self.host, self.config.server_id)
             self._frontend = ZenohFrontend(self._session, self.engine, self.config.pool, self.config.server_id)
         except BaseException:

@@ -13,7 +13,7 @@ import threading
 import zenoh
 from google.protobuf.message import DecodeError
 
-from model_server.engine import Engine
+from model_server.engine import Engine, Outcome
 from protos import pb
 from services import keys
 
@@ -50,7 +50,7 @@ class ZenohFrontend:
         except DecodeError:
             query.reply_err(b"payload is not a bilivla.v1.Observation")
             query.drop()
-            self.engine.metrics.requests.labels(outcome="bad_request").inc()
+            self.engine.metrics.requests.labels(outcome=Outcome.BAD_REQUEST.value).inc()
             return
         key = query.key_expr
 

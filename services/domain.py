@@ -123,6 +123,12 @@ class Mode(enum.StrEnum):
     FAULT = "fault"
     ESTOP = "estop"
 
+    @property
+    def moves(self) -> bool:
+        """Whether the cart moves under the model in this mode: the only modes in which an event may
+        produce a move, and the modes that guard a model activation."""
+        return self in (Mode.AUTONOMOUS, Mode.FALLBACK)
+
 
 class FallbackReason(enum.StrEnum):
     """Why the supervisor overrode or replaced the model's action."""
@@ -140,6 +146,26 @@ class FallbackReason(enum.StrEnum):
     CAMERA_STALE = "camera_stale"
     EXHAUSTED = "exhausted"
     DRIVE_FAULT = "drive_fault"
+
+    @property
+    def is_request_failure(self) -> bool:
+        """Whether only a model request can end with this reason (the command answering it is that
+        request's step): no valid decision by the deadline, for whatever cause."""
+        return self in _REQUEST_FAILURES
+
+
+_REQUEST_FAILURES = frozenset(
+    {
+        FallbackReason.DEADLINE_MISS,
+        FallbackReason.NO_SERVER,
+        FallbackReason.MALFORMED,
+        FallbackReason.STALE,
+        FallbackReason.WRONG_EPOCH,
+        FallbackReason.FORMAT_FAILURE,
+        FallbackReason.SERVER_ERROR,
+        FallbackReason.UNACCEPTED_MODEL,
+    }
+)
 
 
 class ControlCommand(enum.StrEnum):

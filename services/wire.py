@@ -64,3 +64,14 @@ def reason_from_pb(value: int) -> FallbackReason | None:
 
 def action_to_pb(action: Action | None) -> pb.Action:
     return pb.ACTION_UNSPECIFIED if action is None else ACTION_TO_PB[action]
+
+
+def is_model_step(executed: pb.ExecutedDecision) -> bool:
+    """Whether an executed command answered a model request: it carries the decision, the request took
+    time, or it failed for a reason only a request ends with (no server alive fails at once)."""
+    reason = PB_TO_REASON.get(executed.reason)
+    return bool(
+        executed.decision_latency_s > 0
+        or executed.HasField("decision")
+        or (reason is not None and reason.is_request_failure)
+    )

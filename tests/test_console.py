@@ -26,7 +26,7 @@ import zenoh
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from apps.cart_watch import edge_link, percentile
+from apps.cart_watch import edge_link
 from apps.console import ConsoleSettings, frame_message, parse_command, run_console, same_origin
 from bench.console_estop import ConsoleStack, NodeScript, browser_missing
 from protos import pb
@@ -55,11 +55,6 @@ def test_edge_link(token: bool, age: float | None, lost: bool, words: str) -> No
     assert link.lost is lost and words in link.reason
 
 
-def test_percentile_is_nearest_rank() -> None:
-    assert percentile([], 50) is None
-    assert percentile([3.0, 1.0, 2.0], 50) == 2.0
-    assert percentile([float(i) for i in range(1, 101)], 99) == 99.0
-    assert percentile([5.0], 99) == 5.0
 
 
 def test_parse_command() -> None:

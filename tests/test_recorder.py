@@ -37,7 +37,7 @@ from edge_agent.camera import Frame
 from edge_agent.config import RecorderConfig
 from edge_agent.inference import InferenceResult, ValidDecision
 from edge_agent.recorder import TOPICS, FlightRecorder, RecordingReader, topic
-from edge_agent.records import StepRecord
+from edge_agent.records import StepRecord, StepSource
 from edge_agent.supervisor import Command, CommandKind
 from protos import pb
 from services.codec import decode_jpeg, encode_jpeg
@@ -153,7 +153,13 @@ class _Run:
         if executed is Action.BACKWARD:
             target = self.joints + Joints(theta_z=-0.4)
         command = Command(
-            CommandKind.MOVE, executed, target, target, False, reason, Mode.FALLBACK if reason else Mode.AUTONOMOUS
+            kind=CommandKind.MOVE,
+            action=executed,
+            target=target,
+            requested=target,
+            clamped=False,
+            reason=reason,
+            mode=Mode.FALLBACK if reason else Mode.AUTONOMOUS,
         )
         self.joints = target
         if reason is not None:
@@ -161,7 +167,17 @@ class _Run:
         frame = Frame(image, captured, seq)
         self.recorder.on_message(observation)
         self.recorder.on_step(
-            StepRecord("step", self.epoch, seq, stage, command, started + 0.03, None, result, frame, jpeg)
+            StepRecord(
+                source=StepSource.STEP,
+                epoch=self.epoch,
+                seq=seq,
+                stage=stage,
+                command=command,
+                sent_mono=started + 0.03,
+                result=result,
+                frame=frame,
+                jpeg=jpeg,
+            )
         )
         state = pb.EdgeState(
             cart_id=CART,

@@ -17,7 +17,6 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 from edge_agent.config import KinematicsConfig, SupervisorConfig
 from edge_agent.kinematics import clamp, delta, within_limits
 from edge_agent.supervisor import (
-    MOVING_MODES,
     BeginStep,
     CameraStale,
     Command,
@@ -77,7 +76,7 @@ def make(mode: Mode, **changes: object) -> SupervisorState:
         stage=Stage.ENTRY_NAVIGATION,
         epoch=EPOCH,
         next_seq=SEQ + 1,
-        outstanding=(EPOCH, SEQ) if mode in MOVING_MODES else None,
+        outstanding=(EPOCH, SEQ) if mode.moves else None,
         setpoint=HOME,
         position_synced=True,
         fault="drive fault: bend X: check …" if mode is Mode.FAULT else "",
@@ -351,7 +350,9 @@ def test_fallback_exhausts_after_max_retreats_with_an_operator_message() -> None
     assert state.fallback_retreat_rad == pytest.approx(1.6)
     setpoint = state.setpoint
     state, command = step_and_fail(state, R.DEADLINE_MISS)
-    assert command == Command(HOLD, None, setpoint, setpoint, False, R.EXHAUSTED, FT)
+    assert command == Command(
+        kind=HOLD, action=None, target=setpoint, requested=setpoint, clamped=False, reason=R.EXHAUSTED, mode=FT
+    )
     assert state.mode is FT and state.setpoint == setpoint
     assert (
         state.fault == "fallback exhausted after 4 retreats (last: deadline_miss): check the model server, then reset"
@@ -764,7 +765,7 @@ class SupervisorMachine(RuleBasedStateMachine):
         moved = command is not None and command.kind is CommandKind.MOVE
 
         # In estop, paused, idle and fault nothing moves; only the three step events can move at all.
-        if before.mode not in MOVING_MODES or isinstance(event, (Control, StageChanged, BeginStep)):
+        if not before.mode.moves or isinstance(event, (Control, StageChanged, BeginStep)):
             assert not moved, (before.mode, event)
         # No MOVE from a reply or failure that is not the outstanding request's.
         if isinstance(event, (DecisionArrived, RequestFailed)) and (event.epoch, event.seq) != before.outstanding:
@@ -829,7 +830,7 @@ class SupervisorMachine(RuleBasedStateMachine):
             return
         state = self.supervisor.state
         if state.outstanding is not None:
-            assert state.mode in MOVING_MODES
+            assert state.mode.moves
             assert state.outstanding[0] == state.epoch and state.outstanding[1] < state.next_seq
         assert (state.mode is Mode.FAULT) <= bool(state.fault)
         if state.mode is Mode.AUTONOMOUS:

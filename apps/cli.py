@@ -182,9 +182,20 @@ def serve(
 def edge(
     config: ConfigOpt = None,
     sim: Annotated[
-        bool, typer.Option("--sim", help="Drive the simulated phantom (camera and CANopen drives).")
+        bool,
+        typer.Option(
+            "--sim",
+            help="Drive the simulated phantom (camera and CANopen drives) instead of the devices the cart "
+            "config names; the only way to the simulator.",
+        ),
     ] = False,
-    seed: Annotated[int, typer.Option(help="Simulator seed (anatomy, lighting, start pose).")] = 0,
+    sim_seed: Annotated[int, typer.Option("--sim-seed", help="--sim: the phantom's seed (anatomy, lighting).")] = 0,
+    sim_start: Annotated[
+        str, typer.Option("--sim-start", help="--sim: the task whose random start pose the drives start at.")
+    ] = "entry",
+    sim_start_seed: Annotated[
+        int | None, typer.Option("--sim-start-seed", help="--sim: seed of that start pose (default: --sim-seed).")
+    ] = None,
     cart_id: Annotated[str | None, typer.Option("--cart-id", help="This cart's id.")] = None,
     connect: ConnectOpt = None,
     mode: Annotated[str | None, typer.Option(help="Zenoh mode: peer, client or router.")] = None,
@@ -196,16 +207,25 @@ def edge(
 ) -> None:
     """Run the edge agent: camera → model server → safety supervisor → CANopen drives."""
     _setup_logging(verbose)
-    from apps.edge import EdgeStartError, run_edge
+    from apps.edge import EdgeStartError, SimOptions, run_edge
     from edge_agent.config import EdgeConfig
 
+    simulated: SimOptions | None = None
+    if sim:
+        try:
+            simulated = SimOptions(sim_seed, Stage.parse(sim_start), sim_start_seed)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--sim-start") from exc
+    elif sim_start != "entry" or sim_start_seed is not None:
+        typer.echo("error: --sim-start and --sim-start-seed need --sim", err=True)
+        raise typer.Exit(2)
     direct = {"cart_id": cart_id, "step_hz": step_hz, "decision_deadline_s": deadline, "metrics_port": metrics_port}
     if sim:
         direct["camera.source"] = "sim"
     conf: EdgeConfig = _load(config, EdgeConfig, set_, **direct, **_zenoh_overrides(mode, connect))
     stop = _stop_event()
     try:
-        run_edge(conf, stop, sim_seed=seed if sim or conf.camera.source == "sim" else None)
+        run_edge(conf, stop, simulated)
     except EdgeStartError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc

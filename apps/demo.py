@@ -29,6 +29,7 @@ from services.processes import ProcessGroup, free_port, wait_port
 from services.stats import percentile
 from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, STAGE_TO_PB, box_from_pb, is_model_step
 from services.zenoh_session import open_session
+from sim.success import stage_succeeded
 
 log = logging.getLogger("bilivla.demo")
 
@@ -53,17 +54,6 @@ class DemoOptions:
 # (quick stop after 300 ms of silence) instead of a real cart's 50 ms, where the heartbeat comes
 # from the kernel and the watch from the drive's firmware; each configuration SDO gets 1 s, not 0.3 s.
 SIM_CAN_ARGS = ["--set", "can.heartbeat_period_s=0.1", "--set", "can.sdo_timeout_s=1.0"]
-
-
-def stage_succeeded(stage: Stage, truth: pb.SimTruth, last_action: int = pb.ACTION_UNSPECIFIED) -> bool:
-    """The paper's success criteria per task, on the phantom's ground truth. Calculus localisation
-    "aligns the visual axis with the calculus and halts in close proximity": centred and close per
-    the ground truth, and the edge has executed the model's stop."""
-    if stage is Stage.ENTRY_NAVIGATION:
-        return truth.entry_reached
-    if stage is Stage.LUMEN_TRAVERSAL:
-        return truth.calculus_discovered
-    return truth.calculus_centred and last_action == pb.ACTION_STOP
 
 
 class _Watcher:
@@ -148,7 +138,7 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
             [
                 "edge",
                 "--sim",
-                "--seed",
+                "--sim-seed",
                 str(options.seed),
                 "--cart-id",
                 CART,

@@ -1,6 +1,6 @@
 """Composition of the edge process: real or simulated cart, wired to the same edge agent.
 
-The edge agent cannot tell a simulated cart from a real one: with ``sim_seed`` the simulated CiA 402
+The edge agent cannot tell a simulated cart from a real one: with ``SimOptions`` the simulated CiA 402
 drives sit on python-can's ``virtual`` bus exactly where real drives would sit on ``socketcan``, and
 the phantom is rendered from the positions those drives report. The phantom's ground truth goes out
 on the simulator's own key for the demo and the evaluation, never into the edge agent.
@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import zenoh
@@ -26,6 +26,7 @@ from edge_agent.supervisor import Supervisor
 from edge_agent.telemetry import MetricsSubscriber, ZenohTelemetry
 from protos import pb
 from services import keys
+from services.domain import Stage
 from services.metrics import serve_metrics
 from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
 from services.zenoh_session import ZenohConnectError, open_session
@@ -85,14 +86,46 @@ class SimTruthPublisher:
         self._pub.put(message.SerializeToString())
 
 
+@dataclass(frozen=True, slots=True)
+class SimOptions:
+    """The simulated cart of ``bilivla edge --sim``: the phantom's seed and where its drives are homed."""
+
+    # Seed of the phantom: anatomy, lighting, appearance.
+    seed: int = 0
+    # The task whose random start pose the drives' zero is placed at.
+    start: Stage = Stage.ENTRY_NAVIGATION
+    # Seed of that start pose; None: ``seed``.
+    start_seed: int | None = None
+
+
+def check_cart_devices(config: EdgeConfig) -> None:
+    """A real cart names its camera and its CAN interface; nothing falls back to the simulator.
+    Raises ``EdgeStartError`` naming the missing key, with an example."""
+    if not config.camera.source:
+        raise EdgeStartError(
+            "camera.source is not set: the cart config must name the endoscope camera, e.g.\n"
+            '  [camera]\n  source = "opencv"\n  device = "/dev/video0"\n'
+            "(`bilivla edge --sim` runs the simulated phantom instead)"
+        )
+    if config.camera.source == "sim":
+        raise EdgeStartError("camera.source = 'sim' is the simulated phantom: only `bilivla edge --sim` starts it")
+    if not config.can.interface:
+        raise EdgeStartError(
+            "can.interface is not set: the cart config must name the drives' CAN bus, e.g.\n"
+            '  [can]\n  interface = "socketcan"\n  channel = "can0"\n'
+            "(`bilivla edge --sim` runs the simulated drives instead)"
+        )
+
+
 def build_edge(
     config: EdgeConfig,
     session: zenoh.Session,
-    sim_seed: int | None = None,
+    sim: SimOptions | None = None,
     registry: CollectorRegistry | None = None,
     subscribers: list[EdgeSubscriber] | None = None,
 ) -> EdgeProcess:
-    """Build (not start) the edge agent; with ``sim_seed`` on the simulated cart."""
+    """Build (not start) the edge agent: on the devices the config names, or with ``sim`` on the
+    simulated cart. Raises ``EdgeStartError`` naming what is missing."""
     registry = registry if registry is not None else CollectorRegistry()
     metrics = EdgeMetrics(registry, config.decision_deadline_s)
     closers: list[Any] = []
@@ -100,21 +133,30 @@ def build_edge(
     sim_camera: Any = None
     camera: CameraSource
     subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
-    if sim_seed is not None:
+    if sim is not None:
         from sim.camera import SimCamera
         from sim.drives import SimulatedCart
         from sim.phantom import Phantom
 
-        if config.can.interface != "virtual":
+        if config.can.interface not in ("", "virtual"):
             raise EdgeStartError("the simulated cart needs can.interface = 'virtual'")
+        config = replace(config, can=replace(config.can, interface="virtual"))
         sim_cart = SimulatedCart(config.can)
         sim_cart.start()
         closers.append(sim_cart.stop)
-        phantom = Phantom(sim_seed)
-        sim_camera = SimCamera.for_cart(phantom, sim_cart, config.camera, seed=sim_seed)
+        phantom = Phantom(sim.seed)
+        sim_camera = SimCamera.for_cart(
+            phantom,
+            sim_cart,
+            config.camera,
+            seed=sim.seed,
+            start=sim.start,
+            start_seed=sim.seed if sim.start_seed is None else sim.start_seed,
+        )
         camera = sim_camera
         subs.append(SimTruthPublisher(session, config.cart_id, sim_camera))
     else:
+        check_cart_devices(config)
         try:
             camera = open_camera(config.camera)
         except CameraError as exc:
@@ -162,8 +204,10 @@ def start_recorder(process: EdgeProcess, config: EdgeConfig) -> FlightRecorder:
     return recorder
 
 
-def run_edge(config: EdgeConfig, stop: threading.Event, sim_seed: int | None = None) -> None:
+def run_edge(config: EdgeConfig, stop: threading.Event, sim: SimOptions | None = None) -> None:
     """Run the edge until ``stop`` is set. Raises ``EdgeStartError`` naming what failed."""
+    if sim is None:
+        check_cart_devices(config)  # before anything is opened
     try:
         session = open_session(config.zenoh)
     except ZenohConnectError as exc:
@@ -171,7 +215,7 @@ def run_edge(config: EdgeConfig, stop: threading.Event, sim_seed: int | None = N
     process: EdgeProcess | None = None
     http = None
     try:
-        process = build_edge(config, session, sim_seed)
+        process = build_edge(config, session, sim)
         if config.recorder.enabled:  # the flight recorder: attached before the first step, closed after the agent
             process.closers.append(start_recorder(process, config).close)
         try:

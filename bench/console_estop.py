@@ -114,7 +114,7 @@ class ConsoleStack:
         self.procs.start(
             "edge",
             [
-                "edge", "--sim", "--seed", str(self.seed), "--cart-id", self.cart_id, "--connect", self.endpoint,
+                "edge", "--sim", "--sim-seed", str(self.seed), "--cart-id", self.cart_id, "--connect", self.endpoint,
                 "--step-hz", str(self.step_hz), "--deadline", str(deadline), "--metrics-port", "0",
                 "--set", f"recorder.directory={self.log_dir / 'recordings'}",
                 *SIM_CAN_ARGS, *SIM_LOAD_ARGS,

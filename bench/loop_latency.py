@@ -77,7 +77,7 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
     request, which would wake the other transport's threads in between)."""
     frame = endoscope_like_frame()
     channel = f"bench-{uuid.uuid4().hex}"
-    can_config = CanConfig(channel=channel)
+    can_config = CanConfig(interface="virtual", channel=channel)
     # The simulated drives' motion thread at 200 Hz rather than 1 kHz: it shares this process's GIL
     # with the code being measured, and a real cart's drives take no CPU of the edge at all.
     cart = SimulatedCart(can_config, step_period_s=0.005)
@@ -200,6 +200,7 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
             "cart_id": "bench",
             "zenoh.mode": "client",
             "zenoh.connect": [f"tcp/127.0.0.1:{port}"],
+            "can.interface": "virtual",
             "can.channel": f"bench-{uuid.uuid4().hex}",
             "metrics_port": 0,
             "step_hz": step_hz,

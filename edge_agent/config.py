@@ -13,8 +13,9 @@ from services.config import ConfigError, ZenohConfig, require_positive
 
 @dataclass
 class CameraConfig:
-    # sim (the simulated phantom), opencv (a capture device) or file (a video file).
-    source: str = "sim"
+    # opencv (a capture device) or file (a video file); a cart's config must name it (there is no
+    # default: only `bilivla edge --sim` runs the simulated phantom, as source "sim").
+    source: str = ""
     # OpenCV device index or path, for source = "opencv".
     device: str = "0"
     # Video file, for source = "file"; it loops at its end.
@@ -30,8 +31,9 @@ class CameraConfig:
 
 @dataclass
 class CanConfig:
-    # python-can interface: socketcan on a real cart, virtual for the simulator and tests.
-    interface: str = "virtual"
+    # python-can interface: socketcan on a real cart (socketcand for a CAN bus served over TCP); a cart's
+    # config must name it (no default: `bilivla edge --sim` puts the simulated drives on "virtual").
+    interface: str = ""
     channel: str = "bilivla-cart"
     bitrate: int = 1_000_000
     # Node id under which the master's heartbeat is produced (0x700 + id).

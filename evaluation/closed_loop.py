@@ -4,11 +4,10 @@
 router and one model server (``bilivla serve --backend BACKEND *backend_args``) as processes on
 loopback, then runs every trial of every task as an operator would: it never calls the policy.
 
-One trial = one fresh edge process (``python -m evaluation.closed_loop edge …``, below) on the
-simulated phantom, the same parts as ``bilivla edge --sim``: ``apps.edge.build_edge`` (edge
-agent, safety supervisor, CANopen master, simulated CiA 402 drives on python-can's virtual bus). The
-only difference is where the drives' zero sits in the phantom: ``Phantom.start_joints(task, rng)`` for
-the trial's task, where ``bilivla edge --sim`` always homes at an entry-navigation start. A fresh
+One trial = one fresh edge process on the simulated phantom, started as any run is: ``bilivla edge
+--sim --sim-start TASK --sim-seed PHANTOM --sim-start-seed START`` (edge agent, safety supervisor,
+CANopen master, simulated CiA 402 drives), whose drives' zero sits at ``Phantom.start_joints(task,
+rng)`` for the trial's task, and whose steps are flight-recorded under ``<out>/recordings``. A fresh
 process per trial is the simulated counterpart of re-placing the scope and homing the drives; it
 costs about a second (measured: edge spawn → liveliness token, ``TrialRecord.startup_s``).
 
@@ -20,7 +19,7 @@ camera frame a step sees, and the host's load (deadline misses), depend on timin
 
 The operator's side, per trial: wait for the cart's liveliness and for it to see the server, send
 the task's StageCommand, ENABLE, then judge on the simulator's ground truth (``bilivla/sim/<cart>/
-truth``, never seen by the edge or the server) with ``apps.demo.stage_succeeded``: the paper's
+truth``, never seen by the edge or the server) with ``sim.success.stage_succeeded``: the paper's
 criteria (entry reached; calculus discovered; calculus centred and close, and the model's ``stop``
 executed). The trial ends on the first of:
 
@@ -49,16 +48,12 @@ the log to read) and ``ValueError`` for bad arguments.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
 import math
-import os
-import signal
 import statistics
 import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -66,7 +61,7 @@ from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any
 
 from services.domain import Stage
 from services.stats import percentile
@@ -81,7 +76,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("bilivla.eval")
 
 DEFAULT_TASKS: tuple[Stage, ...] = (Stage.ENTRY_NAVIGATION, Stage.LUMEN_TRAVERSAL, Stage.CALCULUS_LOCALISATION)
-EDGE_MODULE = "evaluation.closed_loop"
 
 
 @dataclass(frozen=True, slots=True)
@@ -408,16 +402,12 @@ def _run_trial(
     watcher = _TrialWatcher(session, cart_id)
     link = CartLink(session, cart_id, operator_id="eval")
     began = time.monotonic()
-    log_file: IO[bytes] | None = None
     try:
         overrides = {
-            "cart_id": cart_id,
             "step_hz": plan.step_hz,
             "decision_deadline_s": plan.deadline_s,
-            "metrics_port": 0,
-            "camera.source": "sim",
-            "zenoh.mode": "client",
-            "zenoh.connect": [endpoint],
+            # Every trial is flight-recorded like any run, beside the evaluation's logs.
+            "recorder.directory": str(logs.parent / "recordings"),
             # As apps.demo.SIM_CAN_ARGS: drives and master share one loaded Python process.
             "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
@@ -425,22 +415,25 @@ def _run_trial(
         }
         args = [
             "edge",
-            "--task",
+            "--sim",
+            "--sim-start",
             spec.stage.value,
-            "--start-seed",
-            str(spec.start_seed),
-            "--phantom-seed",
+            "--sim-seed",
             str(spec.phantom_seed),
-            "--config-json",
-            json.dumps(overrides),
+            "--sim-start-seed",
+            str(spec.start_seed),
+            "--cart-id",
+            cart_id,
+            "--connect",
+            endpoint,
+            "--metrics-port",
+            "0",
+            *(arg for key, value in overrides.items() for arg in ("--set", f"{key}={_toml_value(value)}")),
         ]
-        log_file = open(logs / f"{name}.log", "wb")  # noqa: SIM115 - closed below
-        process = _start_module(procs, name, EDGE_MODULE, args, log_file, logs)
+        process = procs.start(name, args)
         outcome = _operate(link, watcher, process, spec, plan, logs / f"{name}.log")
     finally:
         procs.stop(name)
-        if log_file is not None:
-            log_file.close()
         watcher.close()
         link.close()
     with watcher.changed:
@@ -459,7 +452,7 @@ class _Outcome:
 
 
 class SuccessJudge:
-    """The paper's criterion (``apps.demo.stage_succeeded``) on the ground truth, as it arrives.
+    """The paper's criterion (``sim.success.stage_succeeded``) on the ground truth, as it arrives.
 
     A ground-truth sample and the ExecutedDecision of the same edge step carry the same ``seq``; the
     truth is published just before its command. Calculus localisation needs the model's ``stop``: it
@@ -477,8 +470,8 @@ class SuccessJudge:
 
     def feed(self, executed: Sequence[Any], truths: Sequence[Any]) -> bool:
         """Look at what arrived since the last call (both lists only grow); True once succeeded."""
-        from apps.demo import stage_succeeded
         from protos import pb
+        from sim.success import stage_succeeded
 
         for e in executed[self._seen_executed :]:
             if is_model_step(e):
@@ -497,24 +490,6 @@ class SuccessJudge:
     def _check(self, met: bool, seq: int) -> None:
         if met and self.success_seq is None:
             self.success_seq = seq
-
-
-def _start_module(
-    procs: ProcessGroup, name: str, module: str, args: list[str], out: IO[bytes], logs: Path
-) -> subprocess.Popen[bytes]:
-    """Start ``python -m MODULE ARGS`` under ``procs`` (so that its stop and Ctrl-C handling apply)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", module, *args],
-        stdout=out,
-        stderr=subprocess.STDOUT,
-        stdin=subprocess.DEVNULL,
-        start_new_session=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"),
-    )
-    procs.procs[name] = proc
-    with open(logs / "pids", "a") as pids:
-        pids.write(f"{name} {proc.pid}\n")
-    return proc
 
 
 def _operate(
@@ -678,70 +653,6 @@ def _reason_kind(reason: str) -> str:
     return reason.split(":")[0].split(" after")[0]
 
 
-# ------------------------------------------------------------------------- the per-trial edge process
-
-
-def edge_main(argv: Sequence[str] | None = None) -> int:
-    """``python -m evaluation.closed_loop edge --task T --start-seed S --phantom-seed P --config-json J``.
-
-    ``bilivla edge --sim`` with the drives homed at ``Phantom(P).start_joints(T, default_rng(S))``
-    (``bilivla edge`` homes at an entry start only). Runs until SIGINT/SIGTERM; exit 1 when it cannot
-    start (the message names the part).
-    """
-    parser = argparse.ArgumentParser(prog="python -m evaluation.closed_loop")
-    parser.add_argument("command", choices=["edge"])
-    parser.add_argument("--task", required=True, help="entry, lumen or calculus: where the drives are homed")
-    parser.add_argument("--start-seed", type=int, required=True, help="seed of the start pose")
-    parser.add_argument("--phantom-seed", type=int, required=True, help="seed of the phantom (anatomy, lighting)")
-    parser.add_argument("--config-json", default="{}", help="dotted EdgeConfig overrides as a JSON object")
-    options = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")
-    for noisy in ("zenoh", "can", "canopen"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
-
-    import numpy as np
-
-    from apps.edge import EdgeStartError, build_edge
-    from edge_agent.config import EdgeConfig
-    from services.config import ConfigError, load
-    from services.zenoh_session import ZenohConnectError, open_session
-
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    try:
-        stage = Stage.parse(options.task)
-        config = load(None, EdgeConfig, json.loads(options.config_json))
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        session = open_session(config.zenoh)
-    except ZenohConnectError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    process = None
-    try:
-        process = build_edge(config, session, sim_seed=options.phantom_seed)
-        camera = process.sim_camera
-        # The camera renders at origin + the drives' angles; it has not rendered yet (agent.start opens it).
-        camera.origin = camera.phantom.start_joints(stage, np.random.default_rng(options.start_seed))
-        log.info("drives homed at the %s start pose (seed %d): %s", stage.label, options.start_seed, camera.origin)
-        process.agent.start()
-        stop.wait()
-        return 0
-    except EdgeStartError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except Exception as exc:  # the motors or the camera: say which and stop cleanly
-        log.exception("edge failed to start")
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        if process is not None:
-            process.close()
-        session.close()
-
-
-if __name__ == "__main__":
-    sys.exit(edge_main())
+def _toml_value(value: object) -> str:
+    """``value`` as the TOML literal ``bilivla … --set key=VALUE`` reads (strings, numbers, booleans)."""
+    return json.dumps(value)

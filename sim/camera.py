@@ -66,9 +66,18 @@ class SimCamera(CameraSource):
         self.renders = 0  # how many times the phantom was rendered (the rest were re-emitted)
 
     @classmethod
-    def for_cart(cls, phantom: Phantom, cart: _Cart, config: CameraConfig, seed: int = 0) -> SimCamera:
-        """A camera on ``cart``'s drives, homed at a random entry start drawn from ``seed``."""
-        origin = phantom.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(seed))
+    def for_cart(
+        cls,
+        phantom: Phantom,
+        cart: _Cart,
+        config: CameraConfig,
+        seed: int = 0,
+        start: Stage = Stage.ENTRY_NAVIGATION,
+        start_seed: int | None = None,
+    ) -> SimCamera:
+        """A camera on ``cart``'s drives, whose zero is homed at a random start pose of ``start`` drawn
+        from ``start_seed`` (default: ``seed``, which also seeds the sensor noise)."""
+        origin = phantom.start_joints(start, np.random.default_rng(seed if start_seed is None else start_seed))
         return cls(
             phantom, cart.joints, origin=origin, fps=config.fps, width=config.width, height=config.height, seed=seed
         )

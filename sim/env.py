@@ -138,6 +138,7 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
         self.render_mode = render_mode
         self.reach_timeout_s = reach_timeout_s
         self.can_config = CanConfig(
+            interface="virtual",
             channel=f"gym-{uuid.uuid4().hex}",
             # Drives and master share this Python process: see apps.demo.SIM_CAN_ARGS.
             heartbeat_period_s=0.1,

@@ -13,7 +13,7 @@ from typing import Any
 
 import zenoh
 
-from apps.edge import EdgeProcess, build_edge
+from apps.edge import EdgeProcess, SimOptions, build_edge
 from edge_agent.agent import EdgeAgent
 from edge_agent.config import EdgeConfig
 from edge_agent.records import StepRecord
@@ -57,7 +57,7 @@ class SimEdge:
         self.config = load(None, EdgeConfig, settings)
         self.session = open_session(self.config.zenoh)
         self.recorder = Recorder()
-        self.process: EdgeProcess = build_edge(self.config, self.session, sim_seed=seed, subscribers=[self.recorder])
+        self.process: EdgeProcess = build_edge(self.config, self.session, SimOptions(seed), subscribers=[self.recorder])
         self.process.agent.start()
         self.operator_session = open_session(client_config(router_port))
         self.link = CartLink(self.operator_session, self.cart_id, operator_id="test")

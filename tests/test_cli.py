@@ -55,3 +55,32 @@ def test_cli_errors_are_clear(router_port: int) -> None:
     assert out.returncode == 1 and "Is the router running" in out.stderr
     out = bilivla("edge", "--set", "camra.fps=3")
     assert out.returncode == 2 and "Did you mean 'camera'" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("toml", "words"),
+    [
+        ('cart_id = "cart-7"\n', ["camera.source is not set", 'source = "opencv"', "bilivla edge --sim"]),
+        (
+            'cart_id = "cart-7"\n[camera]\nsource = "opencv"\n',
+            ["can.interface is not set", 'interface = "socketcan"', "bilivla edge --sim"],
+        ),
+        ('[camera]\nsource = "sim"\n[can]\ninterface = "virtual"\n', ["only `bilivla edge --sim` starts it"]),
+    ],
+)
+def test_a_cart_config_without_its_devices_is_refused(tmp_path: Path, toml: str, words: list[str]) -> None:
+    """A real cart never runs the simulator by accident: without --sim the camera and the CAN bus must be
+    named, and the simulated phantom is refused (before any Zenoh session or device is opened)."""
+    cart = tmp_path / "cart.toml"
+    cart.write_text(toml)
+    out = bilivla("edge", "--config", str(cart), "--metrics-port", "0", "--set", "recorder.enabled=false")
+    assert out.returncode == 1, out.stdout + out.stderr
+    for word in words:
+        assert word in out.stderr
+
+
+def test_sim_start_needs_sim() -> None:
+    out = bilivla("edge", "--sim-start", "lumen")
+    assert out.returncode == 2 and "--sim-start and --sim-start-seed need --sim" in out.stderr
+    out = bilivla("edge", "--sim", "--sim-start", "lumin")
+    assert out.returncode == 2 and "Did you mean 'lumen'" in out.stderr

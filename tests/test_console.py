@@ -55,8 +55,6 @@ def test_edge_link(token: bool, age: float | None, lost: bool, words: str) -> No
     assert link.lost is lost and words in link.reason
 
 
-
-
 def test_parse_command() -> None:
     assert parse_command({"control": "ESTOP"}) is ControlCommand.ESTOP
     assert parse_command({"stage": "lumen"}) is Stage.LUMEN_TRAVERSAL

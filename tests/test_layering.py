@@ -27,13 +27,22 @@ def _imports(package: str) -> dict[str, set[str]]:
     return found
 
 
+PARTS = {"edge_agent", "model_server", "sim", "evaluation", "training"}
+APPS = {"apps"}
+
+
 @pytest.mark.parametrize(
     ("package", "forbidden"),
     [
-        ("edge_agent", HEAVY | {"model_server", "sim"}),
-        ("model_server", {"edge_agent", "sim"}),
-        ("protos", {"services", "edge_agent", "model_server", "sim"}),
-        ("sim", HEAVY | {"model_server"}),
+        ("protos", {"services"} | PARTS | APPS),
+        # What every part shares imports none of the parts and not the application layer.
+        ("services", PARTS | APPS),
+        ("edge_agent", HEAVY | {"model_server", "sim"} | APPS),
+        ("model_server", {"edge_agent", "sim"} | APPS),
+        ("sim", HEAVY | {"model_server"} | APPS),
+        # Only the application layer, bench/ and tests/ import the application layer.
+        ("evaluation", APPS),
+        ("training", APPS),
     ],
 )
 def test_package_does_not_import(package: str, forbidden: set[str]) -> None:
@@ -61,7 +70,7 @@ def test_edge_extra_installs_without_torch(tmp_path: Path) -> None:
     assert not installed & HEAVY, f"the edge extra pulled in {installed & HEAVY}"
     code = (
         "import sys; import edge_agent.agent, edge_agent.motors, edge_agent.supervisor, edge_agent.wall_contact, "
-        "apps.cli; bad = sorted(m for m in sys.modules if m.split('.')[0] in "
+        "apps.cli, apps.edge; bad = sorted(m for m in sys.modules if m.split('.')[0] in "
         f"{sorted(HEAVY | {'model_server', 'sim'})!r}); assert not bad, bad; print('ok')"
     )
     out = subprocess.run([str(py), "-c", code], check=True, capture_output=True, text=True, cwd=tmp_path)

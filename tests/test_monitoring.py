@@ -506,7 +506,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         )
         edge_args = ["--cart-id", CART, "--connect", endpoint, "--step-hz", "4", "--deadline", "0.2"]
         edge_args += ["--metrics-port", str(edge_port), *SIM_CAN_ARGS, *LIGHT_CAMERA]
-        edge = procs.start("edge", ["edge", "--sim", "--seed", "7", *edge_args])
+        edge = procs.start("edge", ["edge", "--sim", "--sim-seed", "7", *edge_args])
         config = prometheus_config(edge_port, server_port)
         with _prometheus(config, workdir) as client:
             wait_port(server_port, 60.0, server)

@@ -36,7 +36,10 @@ HEARTBEAT_S = 0.05
 def can_config() -> CanConfig:
     # A channel of its own per test: virtual buses of one process share channels by name.
     return CanConfig(
-        channel=f"test-motors-{uuid.uuid4().hex[:8]}", heartbeat_period_s=HEARTBEAT_S, connect_timeout_s=1.0
+        interface="virtual",
+        channel=f"test-motors-{uuid.uuid4().hex[:8]}",
+        heartbeat_period_s=HEARTBEAT_S,
+        connect_timeout_s=1.0,
     )
 
 

@@ -500,7 +500,7 @@ def _edge_args(endpoint: str, cart: str, directory: Path, *extra: str) -> list[s
     return [
         "edge",
         "--sim",
-        "--seed",
+        "--sim-seed",
         "3",
         "--cart-id",
         cart,

@@ -94,14 +94,14 @@ def our_row(result: ClosedLoopResult, offline: Mapping[str, Any] | None = None, 
         sr = result.sr(None if column == "total" else column) if ran else None
         given = figures.get(column, {})
         cells[column] = TableCell(given.get("miou"), _pct(given.get("pr")), _pct(sr))
-    name = model or backend_label(result.backend)
+    name = model or _label(result.backend)
     return TableRow(name, cells, from_paper=False, note="this run, simulated phantom")
 
 
-def backend_label(backend: str) -> str:
-    if backend == "reference":
-        return "reference (classical baseline, not BiliVLA)"
-    return backend
+def _label(backend: str) -> str:
+    from model_server.backends.base import backend_label  # not at module level: the CLI imports this module
+
+    return backend_label(backend)
 
 
 def paper_rows() -> list[TableRow]:
@@ -229,7 +229,7 @@ def _row_json(row: TableRow) -> dict[str, Any]:
 def _markdown(result: ClosedLoopResult, rows: list[TableRow], summary: dict[str, Any], files: ReportFiles) -> str:
     protocol = result.trials == PAPER_TRIALS_PER_TASK and result.max_steps == PAPER_MAX_STEPS
     lines = [
-        f"# Closed-loop evaluation: {backend_label(result.backend)}",
+        f"# Closed-loop evaluation: {_label(result.backend)}",
         "",
         f"Simulated phantom through the deployed stack (Zenoh router, model server `--backend {result.backend}`"
         + (f" {' '.join(result.backend_args)}" if result.backend_args else "")
@@ -335,7 +335,7 @@ def plot_sr(result: ClosedLoopResult, path: Path) -> None:
     """SR per task: ours (with the 95 % Wilson interval) and, hatched, the paper's rows."""
     plt = _pyplot()
     tasks = [t for t in TASKS if t in result.tasks]
-    groups = [backend_label(result.backend) + " (this run)"] + [f"{r.model} {PAPER_MARK}" for r in PAPER_ROWS]
+    groups = [_label(result.backend) + " (this run)"] + [f"{r.model} {PAPER_MARK}" for r in PAPER_ROWS]
     width = 0.8 / len(groups)
     fig, ax = plt.subplots(figsize=(11, 4.5))
     for g, label in enumerate(groups):
@@ -412,7 +412,7 @@ def plot_latency(result: ClosedLoopResult, path: Path) -> None:
             ax.axvline(value, color="black", linestyle=style, linewidth=1, label=f"p{q} {value:.1f} ms")
     ax.set_xlabel("decision latency (ms), edge request → decision")
     ax.set_ylabel("steps")
-    ax.set_title(f"Decision latency, {backend_label(result.backend)} ({len(values)} decisions)", fontsize=9)
+    ax.set_title(f"Decision latency, {_label(result.backend)} ({len(values)} decisions)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from model_server.backends.base import BackendError, backend_spec
 from services.config import ConfigError, ZenohConfig, require_positive
 
 
@@ -14,7 +15,8 @@ from services.config import ConfigError, ZenohConfig, require_positive
 class ServerConfig:
     server_id: str = "server-1"
     pool: str = "default"
-    # Backend by name: reference (the classical baseline) or qwen-vl (a local Qwen-VL checkpoint).
+    # Backend by name in model_server/backends/base.py:BACKENDS: reference (the classical baseline),
+    # qwen-vl (a local Qwen-VL checkpoint), il-cnn (the imitation-learning baseline).
     backend: str = "reference"
     # qwen-vl: the checkpoint directory (safetensors, loaded offline) and an optional LoRA adapter.
     model: str = ""
@@ -51,18 +53,19 @@ class ServerConfig:
         require_positive(self, "max_batch_size", "max_queue", "warm_up_decisions", "cart_state_stale_s")
         if self.version and not self.registry:
             raise ConfigError(f"version = {self.version!r} needs registry = the registry directory")
-        if self.backend in ("qwen-vl", "il-cnn") and not self.model and not self.version:
+        try:
+            spec = backend_spec(self.backend)
+        except BackendError as exc:
+            raise ConfigError(f"backend: {exc}") from exc
+        if spec.needs_model and not self.model and not self.version:
             raise ConfigError(f"backend {self.backend!r} needs model = the model directory (--model DIR)")
 
     def backend_options(self) -> dict[str, object]:
-        """Constructor arguments of the chosen backend."""
-        if self.backend == "il-cnn":
-            return {"model_dir": self.model, "device": self.device or None}
-        if self.backend != "qwen-vl":
-            return {}
-        return {
+        """Constructor arguments of the chosen backend: the model settings its registry entry takes."""
+        values: dict[str, object] = {
             "model_dir": self.model,
             "adapter_dir": self.adapter or None,
             "device": self.device or None,
             "dtype": self.dtype or None,
         }
+        return {name: values[name] for name in backend_spec(self.backend).options}

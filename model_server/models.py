@@ -32,7 +32,15 @@ from dataclasses import dataclass
 
 import zenoh
 
-from model_server.backends.base import Backend, BackendError, BackendRequest, BackendResult, ModelInfo, create_backend
+from model_server.backends.base import (
+    Backend,
+    BackendError,
+    BackendRequest,
+    BackendResult,
+    ModelInfo,
+    backend_spec,
+    create_backend,
+)
 from model_server.engine import Engine
 from model_server.registry import Manifest, Registry, RegistryError, backend_options, verify
 from protos import pb
@@ -88,8 +96,8 @@ def open_version(registry: Registry, ref: str, device: str | None = None, dtype:
     manifest = registry.get(ref)
     verify(manifest, registry.root)
     options = backend_options(manifest, registry.root)
-    if manifest.backend == "qwen-vl":
-        options |= {"device": device, "dtype": dtype}
+    taken = backend_spec(manifest.backend).options
+    options |= {name: value for name, value in {"device": device, "dtype": dtype}.items() if name in taken}
     return VersionedBackend(create_backend(manifest.backend, **options), manifest)
 
 

@@ -33,7 +33,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from model_server.backends.base import BACKENDS
+from model_server.backends.base import BACKENDS, BackendError, backend_spec
 from model_server.prompt import PROMPT_VERSION
 
 SCHEMA = 1
@@ -233,9 +233,11 @@ def _check_evaluation(evaluation: Mapping[str, object], where: str) -> dict[str,
 def _check_layout(manifest: Manifest, where: str) -> None:
     """What the backend needs is listed: a checkpoint's config and weights, an adapter's config and weights."""
     files = manifest.files
-    if manifest.backend == "reference":
+    if not _needs_model(manifest.backend, where):
         if manifest.base is not None or manifest.adapter is not None or files:
-            raise RegistryError(f"{where}: a reference version has no base, adapter or files (it has no weights)")
+            raise RegistryError(
+                f"{where}: a {manifest.backend} version has no base, adapter or files (it has no weights)"
+            )
         return
     if manifest.base is None:
         raise RegistryError(f"{where}: field 'base': a {manifest.backend} version needs a base checkpoint")
@@ -430,11 +432,11 @@ def _sync_folder(directory: Path) -> None:
 
 def _plan(src: Path | None, backend: str, base: Path | None) -> tuple[dict[str, Path], Path | None]:
     """What to copy (destination folder → source) and the base checkpoint directory."""
-    if backend == "reference":
+    if not _needs_model(backend, "pack"):
         if base is not None:
-            raise RegistryError("pack: a reference version has no base checkpoint")
+            raise RegistryError(f"pack: a {backend} version has no base checkpoint")
         if src is not None and (not Path(src).is_dir() or _files(Path(src))):
-            raise RegistryError(f"pack: a reference version carries no files; leave SRC out (got {src})")
+            raise RegistryError(f"pack: a {backend} version carries no files; leave SRC out (got {src})")
         return {}, None
     if src is None:
         raise RegistryError(f"pack: a {backend} version needs SRC, a checkpoint or a LoRA adapter directory")
@@ -611,9 +613,16 @@ def _location(rel: str, version_dir: Path, base: Path | None) -> Path:
     return version_dir / rel
 
 
+def _needs_model(backend: str, where: str) -> bool:
+    try:
+        return backend_spec(backend).needs_model
+    except BackendError as exc:
+        raise RegistryError(f"{where}: {exc}") from exc
+
+
 def backend_options(manifest: Manifest, root: Path) -> dict[str, object]:
     """``create_backend(manifest.backend, **options)`` keyword arguments; call ``verify`` first."""
-    if manifest.backend == "reference":
+    if not _needs_model(manifest.backend, str(manifest.ref)):
         return {}
     base = base_dir(manifest, root)
     adapter = Path(root) / manifest.name / manifest.version / manifest.adapter if manifest.adapter else None

@@ -125,3 +125,15 @@ def test_rule_config_focus_radius() -> None:
 def test_shipped_example_configs_load(name: str, cls: type) -> None:
     config = load(Path(__file__).resolve().parents[1] / "deploy" / name, cls)
     assert config.zenoh.mode == "client"
+
+
+def test_backend_names_come_from_the_registry() -> None:
+    """An unknown backend is refused on load with a hint, and each backend gets only the settings its
+    registry entry takes."""
+    with pytest.raises(ConfigError, match="Did you mean 'qwen-vl'"):
+        load(None, ServerConfig, {"backend": "qwen-lv"})
+    with pytest.raises(ConfigError, match="needs model"):
+        load(None, ServerConfig, {"backend": "il-cnn"})
+    served = load(None, ServerConfig, {"backend": "il-cnn", "model": "/m", "adapter": "/a", "dtype": "bf16"})
+    assert served.backend_options() == {"model_dir": "/m", "device": None}
+    assert load(None, ServerConfig).backend_options() == {}

@@ -101,20 +101,52 @@ class Backend(ABC):
         """Free what ``load`` took (device memory); the backend is not used afterwards."""
 
 
-BACKENDS: dict[str, str] = {
-    "reference": "model_server.backends.reference:ReferenceBackend",
-    "qwen-vl": "model_server.backends.qwen_vl:QwenVLBackend",
-    "il-cnn": "model_server.backends.il_cnn:ILCNNBackend",
+@dataclass(frozen=True, slots=True)
+class BackendSpec:
+    """A backend in the registry: where its class is (imported lazily) and what it needs."""
+
+    # "module:Class".
+    target: str
+    # Whether it serves files (a model directory or a registry version's); the reference baseline does not.
+    needs_model: bool = True
+    # Which of the server's model settings its constructor takes (model_dir, adapter_dir, device, dtype).
+    options: tuple[str, ...] = ()
+    # How reports and tables name it; empty: its registry name.
+    label: str = ""
+
+
+# The one place that names the backends: the config, the registry, the CLI and the reports ask it.
+BACKENDS: dict[str, BackendSpec] = {
+    "reference": BackendSpec(
+        "model_server.backends.reference:ReferenceBackend",
+        needs_model=False,
+        label="reference (classical baseline, not BiliVLA)",
+    ),
+    "qwen-vl": BackendSpec(
+        "model_server.backends.qwen_vl:QwenVLBackend", options=("model_dir", "adapter_dir", "device", "dtype")
+    ),
+    "il-cnn": BackendSpec("model_server.backends.il_cnn:ILCNNBackend", options=("model_dir", "device")),
 }
+
+
+def backend_spec(name: str) -> BackendSpec:
+    """The registry's entry for ``name``; ``BackendError`` (with "did you mean") for an unknown one."""
+    spec = BACKENDS.get(name)
+    if spec is None:
+        close = difflib.get_close_matches(name, list(BACKENDS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise BackendError(f"unknown backend {name!r} (known: {', '.join(sorted(BACKENDS))}).{hint}")
+    return spec
+
+
+def backend_label(name: str) -> str:
+    """How reports name the backend ``name`` (an unknown name as it is)."""
+    spec = BACKENDS.get(name)
+    return spec.label or name if spec is not None else name
 
 
 def create_backend(name: str, **kwargs: object) -> Backend:
     """Instantiate the backend registered under ``name`` (imported lazily)."""
-    entry = BACKENDS.get(name)
-    if entry is None:
-        close = difflib.get_close_matches(name, list(BACKENDS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise BackendError(f"unknown backend {name!r} (known: {', '.join(sorted(BACKENDS))}).{hint}")
-    module, _, cls = entry.partition(":")
+    module, _, cls = backend_spec(name).target.partition(":")
     backend: Backend = getattr(importlib.import_module(module), cls)(**kwargs)
     return backend

@@ -153,6 +153,7 @@ def serve(
 ) -> None:
     """Run a model server answering Observations on bilivla/infer/<pool>."""
     _setup_logging(verbose)
+    from apps.env import admin_token
     from model_server.backends.base import BackendError
     from model_server.config import ServerConfig
     from model_server.registry import RegistryError
@@ -170,6 +171,7 @@ def serve(
         "version": version,
     }
     conf: ServerConfig = _load(config, ServerConfig, set_, **direct, **_zenoh_overrides(mode, connect))
+    conf.admin_token = admin_token(conf.admin_token)
     stop = _stop_event()
     try:
         ModelServer(conf).run(stop)
@@ -234,12 +236,13 @@ def edge(
 @contextlib.contextmanager
 def _cart_link(connect: list[str] | None, cart_id: str) -> Iterator[CartLink]:
     """A link to a live cart over a client session; exits with a clear error when there is none."""
+    from apps.env import operator_zenoh
     from services.operator import CartLink
-    from services.zenoh_session import ZenohConnectError, open_session, operator_config
+    from services.zenoh_session import ZenohConnectError, open_session
 
     endpoints = list(connect or ["tcp/127.0.0.1:7447"])
     try:
-        session = open_session(operator_config(endpoints))
+        session = open_session(operator_zenoh(endpoints))
     except (ZenohConnectError, cfg.ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
@@ -454,13 +457,14 @@ def _model_op(op: Any, server: str, connect: list[str] | None, timeout: float, *
     import getpass
     import socket
 
+    from apps.env import operator_zenoh
     from model_server.admin import send_command
     from protos import pb
-    from services.zenoh_session import ZenohConnectError, open_session, operator_config
+    from services.zenoh_session import ZenohConnectError, open_session
 
     command = pb.ModelCommand(op=op, requested_by=f"{getpass.getuser()}@{socket.gethostname()}", **fields)
     try:
-        session = open_session(operator_config(connect))
+        session = open_session(operator_zenoh(connect))
     except (ZenohConnectError, cfg.ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc

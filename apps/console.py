@@ -337,13 +337,14 @@ def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) 
     """Serve until SIGINT/SIGTERM (or ``stop`` is set). Raises ``ConsoleStartError``."""
     import uvicorn
 
-    from services.zenoh_session import ZenohConnectError, open_session, operator_config
+    from apps.env import operator_zenoh
+    from services.zenoh_session import ZenohConnectError, open_session
 
     stop = stop if stop is not None else threading.Event()
     _stop_on_signals(stop)
     sock = _bind(settings.host, settings.port)
     try:
-        session = open_session(operator_config(list(settings.connect)))
+        session = open_session(operator_zenoh(list(settings.connect)))
     except (ZenohConnectError, ValueError) as exc:  # ValueError: ConfigError of the TLS environment
         sock.close()
         raise ConsoleStartError(str(exc)) from exc

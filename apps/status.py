@@ -130,9 +130,10 @@ def status(
     from rich.live import Live
 
     from apps.cart_watch import CartWatch
+    from apps.env import operator_zenoh
     from edge_agent.config import EdgeConfig, KinematicsConfig
     from services.config import ConfigError, load
-    from services.zenoh_session import ZenohConnectError, open_session, operator_config
+    from services.zenoh_session import ZenohConnectError, open_session
 
     try:
         edge = load(cart_config, EdgeConfig) if cart_config is not None else None
@@ -140,7 +141,7 @@ def status(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     try:
-        session = open_session(operator_config(connect))
+        session = open_session(operator_zenoh(connect))
     except (ZenohConnectError, ConfigError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc

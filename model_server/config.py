@@ -41,8 +41,8 @@ class ServerConfig:
     version: str = ""
     # Synthetic decisions a version serves after loading, before it counts as loaded.
     warm_up_decisions: int = 3
-    # Bearer token of the HTTP admin routes; empty: read BILIVLA_ADMIN_TOKEN, and if that is unset too
-    # the admin routes answer 503 (never open without a token).
+    # Bearer token of the HTTP admin routes; empty: `bilivla serve` takes BILIVLA_ADMIN_TOKEN, and if that
+    # is unset too the admin routes answer 503 (never open without a token).
     admin_token: str = ""
     # A cart's EdgeState older than this no longer counts when guarding activation, seconds.
     cart_state_stale_s: float = 2.0

@@ -10,7 +10,6 @@ Zenoh front end declare itself, and ``/ready`` turns 200. ``run`` blocks until t
 from __future__ import annotations
 
 import logging
-import os
 import threading
 import time
 from pathlib import Path
@@ -77,8 +76,7 @@ class ModelServer:
         app = None
         if self.config.http_port:
             app = create_app(self.engine, self.registry, ready=False)
-            token = self.config.admin_token or os.environ.get("BILIVLA_ADMIN_TOKEN", "")
-            add_admin_routes(app, self.host, token)
+            add_admin_routes(app, self.host, self.config.admin_token)
             self._http = HttpServer(app, self.config.http_host, self.config.http_port)
             self._http.start()
         try:

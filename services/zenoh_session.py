@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 from pathlib import Path
 
 import zenoh
@@ -58,31 +57,26 @@ def open_session(config: ZenohConfig) -> zenoh.Session:
         raise ZenohConnectError(f"cannot open a Zenoh {config.mode} session on {where}: {exc}.{hint}") from exc
 
 
-TLS_DIR_ENV = "BILIVLA_TLS_DIR"
-TLS_IDENTITY_ENV = "BILIVLA_TLS_IDENTITY"
-
-
-def operator_config(connect: list[str] | None) -> ZenohConfig:
+def operator_config(connect: list[str] | None, tls_dir: str = "", tls_identity: str = "") -> ZenohConfig:
     """The client session of an operator tool (stage, control, status, model, console): the given
-    endpoints (default the local router), and, when ``BILIVLA_TLS_DIR`` and ``BILIVLA_TLS_IDENTITY``
-    are set, that identity's certificate from ``bilivla certs init`` (``<dir>/<identity>.pem``, its key
-    and ``<dir>/ca.pem``) for the deployment's mTLS routers. Raises ``ConfigError`` for half a setting
-    or a missing file."""
+    endpoints (default the local router), and, with ``tls_dir`` and ``tls_identity``, that identity's
+    certificate from ``bilivla certs init`` (``<dir>/<identity>.pem``, its key and ``<dir>/ca.pem``) for
+    the deployment's mTLS routers. Raises ``ConfigError`` for half a setting or a missing file (the
+    messages name the environment variables the entry points read them from, ``apps/env.py``)."""
     from services.config import ConfigError, TlsConfig
 
     endpoints = list(connect or ["tcp/127.0.0.1:7447"])
-    directory, identity = os.environ.get(TLS_DIR_ENV, ""), os.environ.get(TLS_IDENTITY_ENV, "")
-    if not directory and not identity:
+    if not tls_dir and not tls_identity:
         return ZenohConfig(mode="client", connect=endpoints)
-    if not directory or not identity:
+    if not tls_dir or not tls_identity:
         raise ConfigError(
-            f"set both {TLS_DIR_ENV} and {TLS_IDENTITY_ENV} (e.g. deploy/certs and operator-cli), or neither"
+            "set both BILIVLA_TLS_DIR and BILIVLA_TLS_IDENTITY (e.g. deploy/certs and operator-cli), or neither"
         )
-    base = Path(directory)
-    files = (base / "ca.pem", base / f"{identity}.pem", base / f"{identity}-key.pem")
+    base = Path(tls_dir)
+    files = (base / "ca.pem", base / f"{tls_identity}.pem", base / f"{tls_identity}-key.pem")
     missing = [str(f) for f in files if not f.is_file()]
     if missing:
-        raise ConfigError(f"{', '.join(missing)} not found: issue them with `bilivla certs init {directory}`")
+        raise ConfigError(f"{', '.join(missing)} not found: issue them with `bilivla certs init {tls_dir}`")
     tls = TlsConfig(str(files[0]), str(files[1]), str(files[2]))
     return ZenohConfig(mode="client", connect=endpoints, tls=tls)
 

@@ -354,7 +354,7 @@ def test_routers_find_their_config_and_certificates(name: str, router: str) -> N
 def test_environment_is_read_by_something(name: str) -> None:
     """Every BILIVLA_* variable a service sets is read by its image's health check, its command or our code."""
     readers = "".join(p.read_text() for p in (DEPLOY / "edge.Dockerfile", DEPLOY / "server.Dockerfile"))
-    readers += (ROOT / "model_server" / "server.py").read_text() + (ROOT / "services" / "zenoh_session.py").read_text()
+    readers += (ROOT / "apps" / "env.py").read_text()  # the only module that reads the environment
     for service_name, service in compose(name)["services"].items():
         command = json.dumps(service.get("command", []))
         for variable in service.get("environment", {}):

@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import statistics
 import sys
 import time
 import uuid
@@ -28,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.stats import summary_ms  # noqa: E402
 from bench.transport import WebsocketPair, ZenohPair  # noqa: E402
 from edge_agent.camera import CameraSource  # noqa: E402
 from edge_agent.config import CanConfig, EdgeConfig  # noqa: E402
@@ -37,22 +37,6 @@ from services.codec import encode_jpeg  # noqa: E402
 from services.config import load  # noqa: E402
 from services.domain import Joints  # noqa: E402
 from sim.drives import SimulatedCart  # noqa: E402
-
-
-def pct(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
-
-
-def summary_ms(values: list[float]) -> dict[str, float]:
-    ms = [v * 1000 for v in values]
-    return {
-        "n": len(ms),
-        "p50_ms": round(pct(ms, 50), 3),
-        "p99_ms": round(pct(ms, 99), 3),
-        "mean_ms": round(statistics.fmean(ms), 3),
-        "max_ms": round(max(ms), 3),
-    }
 
 
 def endoscope_like_frame(seed: int = 0) -> np.ndarray:

@@ -51,6 +51,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from prometheus_client import CollectorRegistry  # noqa: E402
 
+from bench.stats import summary_ms  # noqa: E402
 from model_server.backends.base import Backend, BackendRequest  # noqa: E402
 from model_server.backends.qwen_vl import QwenVLBackend  # noqa: E402
 from model_server.engine import Engine  # noqa: E402
@@ -67,24 +68,6 @@ STAGES = list(Stage)
 
 
 # --- statistics ----------------------------------------------------------------------------------
-
-
-def pct(values: Sequence[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
-
-
-def summary_ms(values: Sequence[float]) -> dict[str, float]:
-    if not values:
-        return {"n": 0, "p50_ms": float("nan"), "p99_ms": float("nan"), "mean_ms": float("nan"), "max_ms": float("nan")}
-    ms = [v * 1000 for v in values]
-    return {
-        "n": len(ms),
-        "p50_ms": round(pct(ms, 50), 3),
-        "p99_ms": round(pct(ms, 99), 3),
-        "mean_ms": round(statistics.fmean(ms), 3),
-        "max_ms": round(max(ms), 3),
-    }
 
 
 def platform_info() -> dict[str, Any]:

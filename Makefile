@@ -45,6 +45,7 @@ bench: setup
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json
 	$(PY) -m bench.train_learning --out artifacts/bench/train_learning.json
 	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
+	$(PY) bench/recorder_fsync.py --out artifacts/bench/recorder_fsync.json
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

@@ -1,8 +1,13 @@
 """``bilivla record``: read the edge's flight recordings (``edge_agent.recorder``).
 
 ``inspect FILE…`` summarises each file: how long, how many model steps, the fallbacks by reason, the
-model versions that decided and the edge software that recorded, and whether the file was finished or
-ends early (an edge killed or out of disk: it reads up to its last complete chunk).
+model versions that decided and the edge software that recorded, and whether the file was finished,
+is still being written by a running edge, ended without a footer (a crash, a power loss or a full disk:
+it reads up to its last complete chunk) or was recovered from such a file.
+
+``recover FILE…`` rewrites unfinished files as finished ones that indexed readers (Foxglove,
+``mcap.reader.make_reader``) open: in place, or to ``--output`` (``edge_agent.recovery``). The edge
+does the same itself for the leftovers it finds at start.
 
 ``export FILE… --out DIR`` turns real runs into training data in the evaluation dataset's layout
 (``evaluation.dataset``): ``DIR/images/<split>/<episode>/<step>.jpg`` and ``DIR/<split>.jsonl``, one
@@ -105,6 +110,8 @@ def summarize(path: Path) -> dict[str, Any]:
         "file": str(path),
         "complete": reader.complete,
         "ends_early": reader.ended_early,
+        "held": reader.hold.value,
+        "recovered": reader.recovered,
         "bytes": path.stat().st_size,
         "cart_id": run.get("cart_id", ""),
         "start_utc": _utc(first),
@@ -132,8 +139,21 @@ def _utc(ns: int | None) -> str:
     return datetime.fromtimestamp(ns / 1e9, UTC).isoformat(timespec="milliseconds")
 
 
+def _state(s: dict[str, Any]) -> str:
+    if not s["complete"]:
+        return f"NOT finished: {s['ends_early']}"
+    recovered = s["recovered"]
+    if recovered:
+        return (
+            f"recovered {recovered.get('recovered_utc', '?')}: {recovered.get('reason', '?')}; kept "
+            f"{recovered.get('kept_bytes', '?')} of {recovered.get('source_bytes', '?')} bytes, "
+            f"read up to {recovered.get('ended_at', '?')}"
+        )
+    return "finished"
+
+
 def format_summary(s: dict[str, Any]) -> str:
-    state = "finished" if s["complete"] else f"NOT finished: {s['ends_early']}"
+    state = _state(s)
     lines = [
         f"{s['file']}  ({s['bytes'] / 1e6:.1f} MB, {state})",
         f"  cart {s['cart_id'] or '?'}, {s['start_utc'] or '-'} → {s['end_utc'] or '-'} ({s['duration_s']:.1f} s)",
@@ -175,6 +195,44 @@ def inspect_command(
         typer.echo(json.dumps(summaries if len(summaries) > 1 else summaries[0], indent=2))
     else:
         typer.echo("\n\n".join(format_summary(s) for s in summaries))
+
+
+# ---------------------------------------------------------------------- recover
+
+
+@record_app.command("recover")
+def recover_command(
+    files: FilesArg,
+    output: Annotated[
+        Path | None,
+        typer.Option(
+            "--output", "-o", help="Write the recovered file here (one FILE only) and leave the original as it is."
+        ),
+    ] = None,
+) -> None:
+    """Make unfinished recordings (crash, power loss, full disk) open in indexed readers such as Foxglove."""
+    from edge_agent.recovery import RecordingRecoveryError, recover
+
+    if output is not None and len(files) != 1:
+        raise typer.BadParameter("--output takes one FILE", param_hint="--output")
+    failed = 0
+    for path in files:
+        try:
+            result = recover(path, output)
+        except RecordingRecoveryError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            failed += 1
+            continue
+        if result.already_finished:
+            typer.echo(f"{path}: finished already (it has its footer): left as it is")
+            continue
+        skipped = f", {result.skipped_chunks} damaged chunks skipped" if result.skipped_chunks else ""
+        typer.echo(
+            f"{path}: recovered {result.messages} messages in {result.chunks} chunks{skipped} to {result.output} "
+            f"(kept {result.kept_bytes} of {result.source_bytes} bytes, read up to {result.ended})"
+        )
+    if failed:
+        raise typer.Exit(2)
 
 
 # ---------------------------------------------------------------------- export
@@ -306,7 +364,7 @@ def export_command(
     for why, n in counts.skipped.items():
         typer.echo(f"  skipped: {why}: {n}")
     for name in counts.unfinished:
-        typer.echo(f"  {name} was not finished (edge stopped without closing it): read up to its last chunk")
+        typer.echo(f"  {name} was not finished (a crash, a power loss or a full disk): read up to its last chunk")
 
 
 if __name__ == "__main__":

@@ -113,8 +113,11 @@ class RecorderConfig:
     # A chunk is closed once it holds this many bytes (MCAP chunk_size) …
     chunk_size: int = 1024 * 1024
     # … and at the latest this many seconds after its first message: at most this much is lost when the
-    # edge is killed (kill -9, not power loss: no fsync). At most 1 s, the promise of the issue.
+    # edge is killed (kill -9). At most 1 s, the promise of the issue.
     flush_period_s: float = 0.5
+    # fsync the file after every chunk closed (in the writer thread, never the control thread): a power cut
+    # then loses at most flush_period_s plus one fsync. Off, it can lose what the kernel had not written back.
+    fsync: bool = True
     # Below this much free space on the recordings' file system, recording stops with an alarm (log
     # error, metric bilivla_edge_recorder_alarm); it resumes in a new file once 1.5 × this much (and at
     # least 64 MiB more) is free again.

@@ -27,9 +27,21 @@ time, messages keep the loop's order even if NTP steps the wall clock, and every
 Threads: ``on_step`` and ``on_message`` (edge loop, camera thread, Zenoh callbacks) take a timestamp and
 append to a bounded queue, dropping the oldest entry when it is full (counted); they never block, never
 raise and never serialise. The writer thread converts, serialises and writes. It closes the MCAP chunk in
-progress and hands it to the OS at least every ``flush_period_s`` (≤ 1 s): a ``kill -9`` of the edge
-loses at most that (the page cache survives the process; a power cut needs an fsync we do not pay).
-Files rotate by size and by age and are named ``<cart>_<UTC start>.mcap``.
+progress at least every ``flush_period_s`` (≤ 1 s) and fsyncs the file after every chunk it closes (by
+time or by ``chunk_size``; ``bilivla_edge_recorder_fsync_seconds``), and the folder after creating a file.
+So a ``kill -9`` of the edge loses at most the last ``flush_period_s`` (the page cache survives the
+process) and a power cut at most ``flush_period_s`` plus one fsync (on storage that honours flushes; with
+``fsync = false`` a power cut can lose whatever the kernel had not yet written back, typically up to 30 s).
+Files rotate by size and by age and are named ``<cart>_<UTC start>.mcap``. The recorder holds an
+exclusive ``flock`` on the file it writes, so readers can tell a file still being written
+(``edge_agent.recovery.in_use``) and no recovery rewrites it under the writer.
+
+Recovery (``edge_agent.recovery``): a file cut by a kill, a power loss or a full disk has no footer, and
+indexed readers refuse it. At start the recorder recovers the unfinished files it finds in its folder
+(left by an earlier run) in a thread of its own, neither the control thread nor the writer; when
+recording resumes after a full disk it recovers the file the disk-full abandoned the same way. Each
+becomes a finished file (index, footer, a ``bilivla.recovery`` metadata record saying what was kept and
+why it was unfinished); ``bilivla_edge_recorder_recoveries_total`` counts them by outcome.
 
 Failures never reach the loop: free space below ``min_free_bytes``, ``ENOSPC`` or any other write error
 stops writing with an alarm (one error log line, ``bilivla_edge_recorder_alarm`` = 1, drops counted by
@@ -37,8 +49,8 @@ reason in ``bilivla_edge_recorder_dropped_total``) and recording resumes in a ne
 room again. Safety behaviour does not depend on the recorder.
 
 Reading: ``RecordingReader`` reads a finished file or one the edge never closed (killed, power cut,
-disk full) record by record, up to its last complete chunk. Raises ``RecordingReadError`` (a
-``ValueError``) for what is not an MCAP file.
+disk full) record by record, up to its last complete chunk, and says which it was. Raises
+``RecordingReadError`` (a ``ValueError``) for what is not an MCAP file.
 """
 
 from __future__ import annotations
@@ -69,9 +81,10 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import build_file_descriptor_set
-from prometheus_client import CollectorRegistry, Gauge
+from prometheus_client import CollectorRegistry, Gauge, Histogram
 from prometheus_client import Counter as PromCounter
 
+from edge_agent import recovery
 from edge_agent.config import RecorderConfig
 from edge_agent.records import StepRecord
 from edge_agent.supervisor import CommandKind
@@ -107,6 +120,10 @@ FRAME_ID = "endoscope"
 
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 _RETRY_S, _MAX_RETRY_S = 2.0, 60.0
+# fsync durations, seconds: a healthy SSD syncs a chunk in a few ms; past flush_period_s the writer lags.
+_FSYNC_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
+# Why a file the recorder recovers was left unfinished (the bilivla.recovery metadata's reason).
+LEFT_BY_EARLIER_RUN = "ended without a footer (crash or power loss): left unfinished by an earlier run of the edge"
 _RESUME_MARGIN_BYTES = 64 * 1024 * 1024
 
 
@@ -215,6 +232,8 @@ class FlightRecorder:
         # Writer-thread state.
         self._file: _OpenFile | None = None
         self._files: list[Path] = []
+        # Left unfinished by an alarm, held (shared lock) until recording resumes and they are recovered.
+        self._abandoned: list[tuple[Path, str, IO[bytes] | None]] = []
         self._alarm = ""
         self._retry_at = 0.0
         self._retry_s = _RETRY_S
@@ -250,11 +269,36 @@ class FlightRecorder:
         self._m_depth = Gauge(
             "bilivla_edge_recorder_queue_depth", "Records waiting for the writer thread.", registry=registry
         )
+        self._m_fsync = Histogram(
+            "bilivla_edge_recorder_fsync_seconds",
+            "Time of one fsync of a recording after a chunk was closed (in the writer thread).",
+            buckets=_FSYNC_BUCKETS,
+            registry=registry,
+        )
+        self._m_recoveries = PromCounter(
+            "bilivla_edge_recorder_recoveries_total",
+            "Unfinished recordings (crash, power loss, full disk) the recorder rewrote as finished files, "
+            "by outcome: recovered, failed (see the edge log).",
+            ["outcome"],
+            registry=registry,
+        )
+        # Files to recover, handed from the writer thread to the recovery thread: (path, why unfinished,
+        # the open file that holds its shared lock until then, if any).
+        self._to_recover: deque[tuple[Path, str, IO[bytes] | None]] = deque()
+        self._recover_wake = threading.Event()
+        self._recovery_thread: threading.Thread | None = None
+        self.recovered: list[recovery.Recovery] = []
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
+        # Leftovers of an earlier run, listed before this run's first file exists (it would be held anyway).
+        for path in recovery.unfinished_files(self.directory):
+            self._to_recover.append((path, LEFT_BY_EARLIER_RUN, None))
         self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
         self._thread.start()
+        self._recovery_thread = threading.Thread(target=self._recover_files, name="recording-recovery", daemon=True)
+        self._recovery_thread.start()
+        self._recover_wake.set()
         if self._log_tap is not None:
             logging.getLogger().addHandler(self._log_tap)
         log.info(
@@ -277,11 +321,21 @@ class FlightRecorder:
         with self._cond:
             self._closing = True
             self._cond.notify()
+        end = time.monotonic() + timeout_s
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 log.error("the flight recorder did not finish within %.0f s: its last file stays unfinished", timeout_s)
             self._thread = None
+        if self._recovery_thread is not None:
+            self._recover_wake.set()  # it ends after the file in progress; the rest waits for the next start
+            self._recovery_thread.join(max(0.1, end - time.monotonic()))
+            self._recovery_thread = None
+        for _path, _why, holder in [*self._to_recover, *self._abandoned]:
+            if holder is not None:
+                holder.close()
+        self._to_recover.clear()
+        self._abandoned.clear()
 
     # ------------------------------------------------------------------ producers (any thread)
     def on_step(self, record: StepRecord) -> None:
@@ -447,6 +501,10 @@ class FlightRecorder:
         log.warning("recording resumed after %r; %s records were dropped", alarm, sum(self._dropped.values()))
         self._m_alarm.set(0)
         self._retry_s = _RETRY_S
+        why = f"ended without a footer: the recorder stopped writing it ({alarm}) while the edge ran on"
+        self._to_recover.extend((path, why, holder) for path, _, holder in self._abandoned)
+        self._abandoned.clear()
+        self._recover_wake.set()
         return True
 
     def _write(self, name: str, message: Message, mono_ns: int, sequence: int) -> bool:
@@ -461,14 +519,18 @@ class FlightRecorder:
             data = message.SerializeToString()
             written = current.stream.tell()
             current.writer.add_message(channel, log_ns, data, log_ns, sequence % 2**32)
+            # The writer closed a chunk (by chunk_size), this message included, if the stream moved.
+            closed_chunk = current.stream.tell() != written
+            if closed_chunk:
+                self._sync(current)
         except OSError as exc:
             self._raise_alarm(exc)
             return False
         current.messages += 1
         self._messages += 1
         self._m_messages.inc()
-        # Bytes in the chunk in progress (the writer finalised a chunk, message included, if tell moved).
-        current.pending_bytes = 0 if current.stream.tell() != written else current.pending_bytes + len(data) + 31
+        # Bytes in the chunk in progress.
+        current.pending_bytes = 0 if closed_chunk else current.pending_bytes + len(data) + 31
         if current.stream.tell() + current.pending_bytes >= self.config.rotate_bytes:
             self._close_file()  # by size: the next message opens the next file
         return True
@@ -503,6 +565,7 @@ class FlightRecorder:
                 path = self.directory / (f"{stem}.mcap" if attempt == 0 else f"{stem}-{attempt}.mcap")
                 try:
                     stream = open(path, "xb")  # noqa: SIM115 - closed in _close_file
+                    recovery.lock(stream)  # held while it is written (module docstring)
                     break
                 except FileExistsError:
                     continue
@@ -521,6 +584,9 @@ class FlightRecorder:
             }
             writer.add_metadata(RUN_METADATA, info)
             stream.flush()  # the header is on disk even if the edge dies before the first chunk
+            if self.config.fsync:  # … and, with the folder's entry, even if the power goes
+                os.fsync(stream.fileno())
+                recovery.fsync_directory(self.directory)
         except OSError as exc:
             if stream is not None:
                 with contextlib.suppress(OSError):
@@ -541,6 +607,7 @@ class FlightRecorder:
         try:
             current.writer.flush()
             current.pending_bytes = 0
+            self._sync(current)
         except OSError as exc:
             self._raise_alarm(exc)
             return
@@ -549,6 +616,14 @@ class FlightRecorder:
             return
         if now - current.started_mono >= self.config.rotate_s:
             self._close_file()  # by age (by size: in _write)
+
+    def _sync(self, current: _OpenFile) -> None:
+        """Hand the chunks written so far to the disk (module docstring). Raises ``OSError``."""
+        current.stream.flush()
+        if self.config.fsync:
+            started = time.perf_counter()
+            os.fsync(current.stream.fileno())
+            self._m_fsync.observe(time.perf_counter() - started)
 
     def _enough_space(self) -> bool:
         free = _free_bytes(self.directory)
@@ -579,6 +654,7 @@ class FlightRecorder:
         current, self._file = self._file, None
         if current is None:
             return
+        finished = False
         try:
             if finish:
                 stats = {
@@ -592,12 +668,70 @@ class FlightRecorder:
                 current.stream.flush()
                 self._report_bytes(current)
                 os.fsync(current.stream.fileno())
+                finished = True
         except OSError as exc:
             log.warning("flight recorder: %s left unfinished (%s); it reads up to its last chunk", current.path, exc)
         finally:
             self._bytes_closed += _tell(current.stream)
             with contextlib.suppress(OSError):
-                current.stream.close()
+                current.stream.close()  # releases its exclusive lock
+            if not finished:
+                self._abandoned.append((current.path, "", _hold_shared(current.path)))
+
+    # ------------------------------------------------------------------ the recovery thread
+    def _recover_files(self) -> None:
+        """Rewrite unfinished files as finished ones, one at a time, until the recorder closes."""
+        while True:
+            self._recover_wake.wait()
+            self._recover_wake.clear()
+            while self._to_recover and not self._closing:
+                path, why, holder = self._to_recover.popleft()
+                if holder is not None:
+                    holder.close()  # recover() takes the exclusive lock
+                self._recover(path, why)
+            if self._closing:
+                return
+
+    def _recover(self, path: Path, why: str) -> None:
+        try:
+            size = path.stat().st_size
+        except OSError:
+            return  # moved or deleted meanwhile
+        free = _free_bytes(path.parent)
+        if free is not None and free - size < self.config.min_free_bytes:
+            self._m_recoveries.labels(outcome="no_room").inc()
+            log.warning(
+                "flight recorder: not recovering %s now (%.0f MB; %.0f MB free, min_free_bytes %.0f MB): it stays "
+                "unfinished until the next start or `bilivla record recover`",
+                path,
+                size / 1e6,
+                free / 1e6,
+                self.config.min_free_bytes / 1e6,
+            )
+            return
+        try:
+            result = recovery.recover(path, reason=why)
+        except recovery.RecordingInUseError:
+            log.info("flight recorder: %s is held by another process; not recovering it", path)
+            return
+        except Exception as exc:  # never let this thread die: count and go on
+            self._m_recoveries.labels(outcome="failed").inc()
+            log.error("flight recorder: could not recover %s: %s", path, exc)
+            return
+        if result.already_finished:
+            return
+        self.recovered.append(result)
+        self._m_recoveries.labels(outcome="recovered").inc()
+        log.warning(
+            "flight recorder: recovered %s (%s): %d messages in %d chunks, %d of %d bytes kept (read up to %s)",
+            path.name,
+            why,
+            result.messages,
+            result.chunks,
+            result.kept_bytes,
+            result.source_bytes,
+            result.ended,
+        )
 
     def _report_bytes(self, current: _OpenFile) -> None:
         size = _tell(current.stream)
@@ -615,6 +749,18 @@ def _log_level(level: int) -> Log.Level.ValueType:
         if level >= threshold:
             return value
     return Log.INFO
+
+
+def _hold_shared(path: Path) -> IO[bytes] | None:
+    """An open file holding ``path``'s shared lock (``recovery.Hold.WAITING``), or None if it cannot."""
+    try:
+        holder = path.open("rb")
+    except OSError:
+        return None
+    if not recovery.lock(holder, shared=True):
+        holder.close()
+        return None
+    return holder
 
 
 def _tell(stream: IO[bytes]) -> int:
@@ -669,15 +815,29 @@ _KNOWN: dict[str, Callable[[bytes], Any]] = {
 }
 
 
+# What an unfinished file's reader says (after a kill, a power cut or a full disk, nobody can tell which
+# from the file; the recorder's own recoveries write the reason into the bilivla.recovery metadata).
+NO_FOOTER = "ended without a footer (crash or power loss, or the disk filled up)"
+BEING_WRITTEN = "still being written by a running edge (it holds the file)"
+WAITING = (
+    "not finished yet: the running edge stopped writing it (a full disk or a write error) and holds it "
+    "to recover it itself once there is room"
+)
+RECOVER_HINT = "`bilivla record recover FILE` makes it open in indexed readers (Foxglove)"
+
+
 class RecordingReader:
     """Reads a recording in file order, finished or not. After ``messages()`` is exhausted,
-    ``complete`` says whether the file had its footer and ``ended_early`` why it did not."""
+    ``complete`` says whether the file had its footer and ``ended_early`` why it did not; ``hold``
+    who held it when it was opened (``recovery.Hold``), ``recovered`` the ``bilivla.recovery``
+    metadata of a file rewritten by ``edge_agent.recovery`` (empty otherwise)."""
 
     def __init__(self, path: str | Path, decode_with_file_schemas: bool = False) -> None:
         self.path = Path(path)
         if not self.path.is_file():
             raise RecordingReadError(f"{self.path} does not exist")
         self._dynamic = decode_with_file_schemas
+        self.hold = recovery.hold(self.path)
         self.complete = False
         self.ended_early = ""
         self.library = ""
@@ -687,6 +847,17 @@ class RecordingReader:
     @property
     def utc_minus_monotonic_ns(self) -> int:
         return int(self.metadata.get(RUN_METADATA, {}).get("utc_minus_monotonic_ns", "0"))
+
+    @property
+    def recovered(self) -> dict[str, str]:
+        return self.metadata.get(recovery.RECOVERY_METADATA, {})
+
+    def _unfinished(self, where: str) -> str:
+        if self.hold is recovery.Hold.WRITING:
+            return f"{BEING_WRITTEN}: read up to {where}"
+        if self.hold is recovery.Hold.WAITING:
+            return f"{WAITING}: read up to {where}"
+        return f"{NO_FOOTER}: read up to {where}; {RECOVER_HINT}"
 
     def messages(self) -> Iterator[Recorded]:
         schemas: dict[int, Schema] = {}
@@ -728,9 +899,9 @@ class RecordingReader:
             except InvalidMagic as exc:
                 raise RecordingReadError(f"{self.path} is not an MCAP file") from exc
             except EndOfFile:
-                self.ended_early = "the file ends without its footer: the edge was stopped without closing it"
+                self.ended_early = self._unfinished("its last complete chunk")
             except McapError as exc:
-                self.ended_early = f"unreadable after offset {f.tell()}: {exc}"
+                self.ended_early = self._unfinished(f"byte {f.tell()} (then unreadable: {exc})")
             finally:
                 self.bytes_read = f.tell()
 

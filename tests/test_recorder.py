@@ -568,7 +568,7 @@ def test_kill_9_loses_at_most_a_second(router_port: int, zsession: SessionFactor
     reader = RecordingReader(path)
     messages = list(reader.messages())
     assert len(messages) == read > 0
-    assert not reader.complete and "without its footer" in reader.ended_early
+    assert not reader.complete and reader.ended_early.startswith("ended without a footer (crash or power loss")
     names = Counter(m.name for m in messages)
     for name in ("camera", "observation", "decision", "executed", "state", "stage", "control", "can/setpoint"):
         assert names[name] > 0, names
@@ -589,6 +589,63 @@ def test_kill_9_loses_at_most_a_second(router_port: int, zsession: SessionFactor
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
     assert summary["complete"] is False and summary["steps"] >= 10
+    assert summary["held"] == "none" and "ended without a footer (crash or power loss" in summary["ends_early"]
+    # The indexed reader refuses the file as the kill left it; `bilivla record recover` makes it open.
+    with path.open("rb") as f, pytest.raises(Exception):  # noqa: B017 - whatever the stock reader raises
+        make_reader(f).get_summary()
+    copy = path.with_name("recovered.mcap.out")
+    out = subprocess.run(
+        [sys.executable, "-m", "apps.record", "recover", str(path), "--output", str(copy)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0 and f"recovered {read} messages" in out.stdout, out
+    with copy.open("rb") as f:
+        indexed = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary_stats = indexed.get_summary()
+        assert summary_stats is not None and summary_stats.statistics is not None
+        assert summary_stats.statistics.message_count == read
+        decoded = [m.log_time for *_, m, _ in indexed.iter_decoded_messages(log_time_order=False)]
+    assert decoded == [m.log_time_ns for m in messages]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_the_next_edge_recovers_what_a_kill_9_left(router_port: int, zsession: SessionFactory, tmp_path: Path) -> None:
+    directory = tmp_path / "rec"
+    with _autonomous_edge(router_port, zsession, tmp_path, directory, "--metrics-port", "0") as (procs, link):
+        assert link.wait_for(lambda s: s.steps >= 6, 30) is not None, "the edge did not step"
+        procs.kill("edge")
+    (left,) = _files(directory)
+    read = len(list(RecordingReader(left).messages()))
+    metrics_port = free_port()
+    args = ("--metrics-port", str(metrics_port))
+    with _autonomous_edge(router_port, zsession, tmp_path / "second", directory, *args) as (procs, link):
+        end = time.monotonic() + 30
+        while _metric(metrics_port, "bilivla_edge_recorder_recoveries_total") < 1 and time.monotonic() < end:
+            time.sleep(0.2)
+        assert _metric(metrics_port, "bilivla_edge_recorder_recoveries_total") == 1
+        state = link.state
+        assert state is not None and state.mode == pb.MODE_AUTONOMOUS  # the loop ran on meanwhile
+        assert procs.stop("edge") == 0
+    with left.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None and summary.statistics.message_count == read
+    log_text = (tmp_path / "second" / "logs" / "edge.log").read_text()
+    assert f"recovered {left.name}" in log_text and "Traceback" not in log_text
+    assert all(RecordingReader(p).hold.value == "none" for p in _files(directory))
+
+
+def _metric(port: int, name: str) -> float:
+    """The sum of a metric's samples on an edge's /metrics (NaN while it does not answer yet)."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as reply:
+            text = reply.read().decode()
+    except OSError:  # /metrics starts just after the agent
+        return float("nan")
+    return sum(s.value for family in text_string_to_metric_families(text) for s in family.samples if s.name == name)
 
 
 @pytest.mark.slow
@@ -605,14 +662,7 @@ def test_a_full_disk_never_stops_the_loop(router_port: int, zsession: SessionFac
         with _autonomous_edge(router_port, zsession, tmp_path, directory, *args) as (procs, link):
 
             def metric(name: str) -> float:
-                try:
-                    with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5) as reply:
-                        text = reply.read().decode()
-                except OSError:  # /metrics starts just after the agent
-                    return float("nan")
-                return sum(
-                    s.value for family in text_string_to_metric_families(text) for s in family.samples if s.name == name
-                )
+                return _metric(metrics_port, name)
 
             end = time.monotonic() + 30
             while metric("bilivla_edge_recorder_alarm") != 1 and time.monotonic() < end:
@@ -626,6 +676,20 @@ def test_a_full_disk_never_stops_the_loop(router_port: int, zsession: SessionFac
             assert state is not None and state.mode == pb.MODE_AUTONOMOUS and not state.fault
             assert state.steps >= steps + 5, "the loop kept stepping with the disk full"
             assert metric("bilivla_edge_recorder_dropped_total") > 0
+            # While the edge runs on, `record inspect` must not say it was stopped (nor that it crashed).
+            for path in _files(directory):
+                out = subprocess.run(
+                    [sys.executable, "-m", "apps.record", "inspect", "--json", str(path)],
+                    cwd=ROOT,
+                    capture_output=True,
+                    text=True,
+                    timeout=60,
+                )
+                assert out.returncode == 0, out.stderr
+                said = json.loads(out.stdout)
+                if not said["complete"]:
+                    assert said["held"] in ("waiting", "writing"), said
+                    assert "stopped without" not in said["ends_early"] and "crash" not in said["ends_early"], said
             assert procs.stop("edge") == 0, "the edge stopped cleanly"
         log_text = (tmp_path / "logs" / "edge.log").read_text()
         assert log_text.count("flight recorder stopped: disk full") == 1

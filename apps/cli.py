@@ -158,6 +158,7 @@ def serve(
     from model_server.config import ServerConfig
     from model_server.registry import RegistryError
     from model_server.server import ModelServer
+    from services.http_bind import HttpBindError
     from services.zenoh_session import ZenohConnectError
 
     direct = {
@@ -175,7 +176,7 @@ def serve(
     stop = _stop_event()
     try:
         ModelServer(conf).run(stop)
-    except (BackendError, RegistryError, ZenohConnectError) as exc:
+    except (BackendError, RegistryError, ZenohConnectError, HttpBindError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
 

@@ -34,7 +34,15 @@ class ServerConfig:
     max_queue: int = 64
     # HTTP API and /metrics port; 0 turns HTTP off.
     http_port: int = 0
+    # Loopback by default. Beyond loopback the server refuses to start without TLS (the two files below)
+    # and a token (api_token or admin_token): plain HTTP would carry tokens and decisions in the clear.
     http_host: str = "127.0.0.1"
+    # HTTPS for the API: a PEM certificate and its key (e.g. server-<id>.pem of `bilivla certs init`).
+    http_tls_cert: str = ""
+    http_tls_key: str = ""
+    # Bearer token of the inference routes (everything under /v1/ but the adapter routes, which take the
+    # admin token); empty: the admin token guards them when one is set, and they are open when none is.
+    api_token: str = ""
     # Model registry root (versions packed with `bilivla model pack`); empty: no remote model operations.
     registry: str = ""
     # Version to serve at start ("name/version" in the registry); empty: the backend/model above.

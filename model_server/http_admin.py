@@ -15,7 +15,9 @@ the reason; nothing changed. The answer is the ``ModelStatus`` as JSON.
 
 # No "from __future__ import annotations": FastAPI must evaluate the Depends() of local functions at def time.
 
+import logging
 import secrets
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -27,6 +29,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from model_server.models import ModelHost
 from protos import pb
+
+log = logging.getLogger(__name__)
 
 
 class VersionBody(BaseModel):
@@ -61,8 +65,17 @@ def status_json(status: pb.ModelStatus) -> dict[str, Any]:
     return MessageToDict(status, preserving_proto_field_name=True, always_print_fields_with_no_presence=True)
 
 
-def add_admin_routes(app: FastAPI, host: ModelHost, token: str) -> None:
+def add_admin_routes(
+    app: FastAPI, host: ModelHost, token: str, on_failure: Callable[[str], None] | None = None
+) -> None:
+    """``on_failure(reason)`` ("missing", "wrong") is called for every refused token (the server counts)."""
     bearer = HTTPBearer(auto_error=False)
+
+    def refuse(request: Request, reason: str) -> None:
+        if on_failure is not None:
+            on_failure(reason)
+        client = request.client.host if request.client is not None else "unknown"
+        log.warning("refused admin %s %s from %s: %s token", request.method, request.url.path, client, reason)
 
     def admin(
         request: Request,
@@ -71,10 +84,12 @@ def add_admin_routes(app: FastAPI, host: ModelHost, token: str) -> None:
         if not token:
             raise HTTPException(503, "the admin API is disabled: start the server with admin_token set")
         if credentials is None or credentials.scheme.lower() != "bearer":
+            refuse(request, "missing")
             raise HTTPException(
                 401, "admin routes need 'Authorization: Bearer <token>'", {"WWW-Authenticate": "Bearer"}
             )
         if not secrets.compare_digest(credentials.credentials.encode(), token.encode()):
+            refuse(request, "wrong")
             raise HTTPException(403, "wrong admin token")
         client = request.client.host if request.client is not None else "unknown"
         return f"http:{client}"

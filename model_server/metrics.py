@@ -58,3 +58,9 @@ class ServerMetrics:
             registry=registry,
         )
         self.model_info = Info("bilivla_server_model", "The active model.", registry=registry)
+        self.auth_failures = Counter(
+            "bilivla_server_auth_failures_total",
+            "HTTP requests refused for their token, by route (inference, admin) and reason (missing, wrong).",
+            ["route", "reason"],
+            registry=registry,
+        )

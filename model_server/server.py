@@ -12,7 +12,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import zenoh
 from fastapi import FastAPI
@@ -24,10 +26,12 @@ from model_server.config import ServerConfig
 from model_server.engine import Engine
 from model_server.http_admin import add_admin_routes
 from model_server.http_api import create_app
+from model_server.http_auth import InferenceToken
 from model_server.metrics import ServerMetrics
 from model_server.models import ModelHost, MovingCarts, open_version
 from model_server.registry import Registry
 from model_server.zenoh_frontend import ZenohFrontend
+from services.http_bind import require_safe_bind, tls_options
 from services.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
@@ -75,9 +79,28 @@ class ModelServer:
         """HTTP up, load and warm the backend, then serve. Raises ``BackendError`` (nothing left running)."""
         app = None
         if self.config.http_port:
+            config = self.config
+            admin_token = config.admin_token  # the entry point fills it from BILIVLA_ADMIN_TOKEN (apps/env.py)
+            api_token = config.api_token or admin_token
+            tls = tls_options(config.http_tls_cert, config.http_tls_key, "the model server's HTTP API")
+            require_safe_bind(
+                "the model server's HTTP API",
+                config.http_host,
+                tls=bool(tls),
+                token=bool(api_token),
+                tls_hint="http_tls_cert and http_tls_key",
+                token_hint="api_token or admin_token (or BILIVLA_ADMIN_TOKEN)",
+            )
             app = create_app(self.engine, self.registry, ready=False)
-            add_admin_routes(app, self.host, self.config.admin_token)
-            self._http = HttpServer(app, self.config.http_host, self.config.http_port)
+            failures = self.metrics.auth_failures
+
+            def counter(route: str) -> Callable[[str], None]:
+                return lambda reason: failures.labels(route=route, reason=reason).inc()
+
+            if api_token:
+                app.add_middleware(InferenceToken, token=api_token, on_failure=counter("inference"))
+            add_admin_routes(app, self.host, admin_token, on_failure=counter("admin"))
+            self._http = HttpServer(app, config.http_host, config.http_port, tls)
             self._http.start()
         try:
             self.backend.load()
@@ -132,12 +155,14 @@ class ModelServer:
 
 
 class HttpServer:
-    """uvicorn serving the FastAPI app in a thread of this process (the engine is shared in memory)."""
+    """uvicorn serving the FastAPI app in a thread of this process (the engine is shared in memory);
+    ``tls``: uvicorn's ssl options (``services.http_bind.tls_options``)."""
 
-    def __init__(self, app: FastAPI, host: str, port: int) -> None:
+    def __init__(self, app: FastAPI, host: str, port: int, tls: dict[str, Any] | None = None) -> None:
         import uvicorn
 
-        self._server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off"))
+        config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="off", **(tls or {}))
+        self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, name="http", daemon=True)
 
     def start(self, timeout_s: float = 10.0) -> None:

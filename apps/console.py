@@ -19,11 +19,19 @@ The overlays of the paper's Fig. 5 are drawn in the page on a canvas above the u
 OpenCV and image work, the overlay of frame N appears when ExecutedDecision N arrives (after the
 frame), and the supervisor's override is a DOM banner that cannot be mistaken for model output.
 
+Who you are: on loopback the console works as on one machine. Bound beyond loopback it refuses to start
+without TLS (``tls_cert`` / ``tls_key``, e.g. ``operator-console.pem`` of ``bilivla certs init``) and an
+operator login token (``apps.console_auth``): the page then shows a login form first, and status,
+commands and the WebSocket need the session cookie it gets (refusals: 401 / close 1008, counted in
+``bilivla_console_auth_failures_total`` on ``/metrics`` and logged). A token also turns the login on
+loopback. Once logged in, the E-STOP is one press away as before.
+
 Safety: the service never sends anything on its own (no command on connect, disconnect, reconnect
 or exit; nothing queued is replayed), so losing the browser or this service moves nothing. Estop is
 accepted in every state, including while the page believes the edge is lost.
 
-Raises at start: ``ConsoleStartError`` (no router, a bad cart config, the port taken).
+Raises at start: ``ConsoleStartError`` (no router, a bad cart config, the port taken, beyond loopback
+without TLS or a login, unusable TLS files).
 """
 
 # No `from __future__ import annotations` here: FastAPI reads the route handlers' annotations at
@@ -33,6 +41,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import signal
 import socket
 import struct
@@ -47,13 +56,16 @@ from urllib.parse import urlparse
 
 import typer
 
+from apps.console_auth import COOKIE, ConsoleAuth
 from edge_agent.config import EdgeConfig, KinematicsConfig
 from services.config import ConfigError, load
 from services.domain import ControlCommand, Stage
+from services.http_bind import HttpBindError, require_safe_bind, tls_options
 
 if TYPE_CHECKING:
     import zenoh
     from fastapi import FastAPI, WebSocket
+    from prometheus_client import CollectorRegistry
 
 
 log = logging.getLogger("bilivla.console")
@@ -70,7 +82,8 @@ class ConsoleStartError(RuntimeError):
 class ConsoleSettings:
     # The cart this console watches and commands.
     cart_id: str = "cart-1"
-    # Where the page is served (loopback by default: the console has no login of its own).
+    # Where the page is served. Loopback by default; beyond loopback the console refuses to start without
+    # TLS (tls_cert, tls_key) and an operator login (login_token).
     host: str = "127.0.0.1"
     port: int = 8090
     # Host names the page may be reached by besides loopback and ``host`` (the cart's name on the OR
@@ -87,6 +100,13 @@ class ConsoleSettings:
     decision_deadline_s: float | None = None
     # Where the limits came from, shown in the page ("defaults" or the cart config's path).
     limits_source: str = "defaults"
+    # HTTPS: a PEM certificate and its key (e.g. operator-console.pem of `bilivla certs init`).
+    tls_cert: str = ""
+    tls_key: str = ""
+    # The operator's login token (empty: no login, loopback only). Read from a file or BILIVLA_CONSOLE_TOKEN.
+    login_token: str = field(default="", repr=False)
+    # How long a login lasts, hours (a day's list; sessions survive a restart of the console service).
+    session_hours: float = 14.0
 
 
 def parse_command(message: dict[str, Any]) -> ControlCommand | Stage:
@@ -126,12 +146,23 @@ class _Viewer:
 class Console:
     """The service: a CartWatch and a CartLink on one Zenoh session, and the FastAPI app on top."""
 
-    def __init__(self, settings: ConsoleSettings, session: "zenoh.Session") -> None:
+    def __init__(
+        self, settings: ConsoleSettings, session: "zenoh.Session", registry: "CollectorRegistry | None" = None
+    ) -> None:
+        from prometheus_client import CollectorRegistry
+
         from apps.cart_watch import CartWatch
         from services.operator import CartLink
 
         self.settings = settings
         self.session = session
+        self.registry = registry if registry is not None else CollectorRegistry()
+        self.auth = ConsoleAuth(
+            settings.login_token,
+            self.registry,
+            session_s=settings.session_hours * 3600,
+            secure=bool(settings.tls_cert),
+        )
         self._loop: asyncio.AbstractEventLoop | None = None
         self._viewers: set[_Viewer] = set()
         # Zenoh puts with congestion control BLOCK must never stall the event loop; one thread per
@@ -190,8 +221,9 @@ class Console:
     # ------------------------------------------------------------------ the web app
     def app(self) -> "FastAPI":
         from fastapi import FastAPI, HTTPException, Request, WebSocket
-        from fastapi.responses import FileResponse, JSONResponse
+        from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
         from fastapi.staticfiles import StaticFiles
+        from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
         from starlette.middleware.trustedhost import TrustedHostMiddleware
 
         @contextlib.asynccontextmanager
@@ -208,18 +240,60 @@ class Console:
         hosts = {"127.0.0.1", "localhost", self.settings.host, *self.settings.allowed_hosts}
         app.add_middleware(TrustedHostMiddleware, allowed_hosts=sorted(hosts))
 
+        auth = self.auth
+
+        def client_of(request: Request | WebSocket) -> str:
+            return request.client.host if request.client else "?"
+
+        def require_session(request: Request, what: str) -> None:
+            reason = auth.check(request.cookies.get(COOKIE))
+            if reason:
+                auth.refuse(reason, what, client_of(request))
+                raise HTTPException(401, "log in first: open the console page and enter the operator token")
+
         @app.get("/", include_in_schema=False)
-        async def index() -> FileResponse:
-            return FileResponse(STATIC / "index.html", headers={"Cache-Control": "no-store"})
+        async def index(request: Request) -> FileResponse:
+            page = "login.html" if auth.check(request.cookies.get(COOKIE)) else "index.html"
+            return FileResponse(STATIC / page, headers={"Cache-Control": "no-store"})
+
+        @app.post("/api/login")
+        async def login(request: Request) -> JSONResponse:
+            if not same_origin(request.headers) or COMMAND_HEADER not in request.headers:
+                raise HTTPException(403, f"logging in needs the page's origin and the {COMMAND_HEADER} header")
+            try:
+                body = await request.json()
+                given = body.get("token") if isinstance(body, dict) else None
+            except ValueError:
+                given = None
+            reason = auth.login(given if isinstance(given, str) else None)
+            if reason:
+                auth.refuse(reason, "a login", client_of(request))
+                return JSONResponse({"ok": False, "error": reason.replace("_", " ")}, status_code=401)
+            log.info("operator logged in from %s", client_of(request))
+            reply = JSONResponse({"ok": True, "session_hours": self.settings.session_hours})
+            reply.set_cookie(value=auth.issue(), **auth.cookie_options())  # type: ignore[arg-type]
+            return reply
+
+        @app.post("/api/logout")
+        async def logout() -> JSONResponse:
+            reply = JSONResponse({"ok": True})
+            reply.delete_cookie(COOKIE, path="/")
+            return reply
+
+        @app.get("/metrics", include_in_schema=False)
+        async def metrics() -> PlainTextResponse:
+            return PlainTextResponse(generate_latest(self.registry).decode(), media_type=CONTENT_TYPE_LATEST)
 
         @app.get("/api/status")
-        async def status() -> JSONResponse:
+        async def status(request: Request) -> JSONResponse:
+            require_session(request, "GET /api/status")
             return JSONResponse(self.snapshot())
 
         async def http_command(request: Request, target: ControlCommand | Stage) -> JSONResponse:
             if not same_origin(request.headers) or COMMAND_HEADER not in request.headers:
                 raise HTTPException(403, f"commands need the page's origin and the {COMMAND_HEADER} header")
-            client = request.client.host if request.client else "?"
+            require_session(request, f"the command {target.value}")
+            client = client_of(request)
             await self.command(target, f"http {client}")
             return JSONResponse({"ok": True, "sent": target.value})
 
@@ -243,6 +317,11 @@ class Console:
         async def ws(websocket: WebSocket) -> None:
             if not same_origin(websocket.headers):
                 await websocket.close(code=1008, reason="cross-origin console connection refused")
+                return
+            reason = auth.check(websocket.cookies.get(COOKIE))
+            if reason:
+                auth.refuse(reason, "the live view (WebSocket)", client_of(websocket))
+                await websocket.close(code=1008, reason="log in first")
                 return
             await websocket.accept()
             await self._serve_viewer(websocket)
@@ -333,14 +412,29 @@ def _stop_on_signals(stop: threading.Event) -> None:
         signal.signal(sig, lambda _signum, _frame: stop.set())
 
 
-def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) -> None:
-    """Serve until SIGINT/SIGTERM (or ``stop`` is set). Raises ``ConsoleStartError``."""
+def run_console(
+    settings: ConsoleSettings, stop: threading.Event | None = None, registry: "CollectorRegistry | None" = None
+) -> None:
+    """Serve until SIGINT/SIGTERM (or ``stop`` is set); metrics on ``registry`` (a new one by default).
+    Raises ``ConsoleStartError``."""
     import uvicorn
 
     from apps.env import operator_zenoh
     from services.zenoh_session import ZenohConnectError, open_session
 
     stop = stop if stop is not None else threading.Event()
+    try:
+        tls = tls_options(settings.tls_cert, settings.tls_key, "the console")
+        require_safe_bind(
+            "the console",
+            settings.host,
+            tls=bool(tls),
+            token=bool(settings.login_token),
+            tls_hint="--tls-cert and --tls-key (e.g. operator-console.pem of `bilivla certs init`)",
+            token_hint="an operator login token (--login-token-file FILE or BILIVLA_CONSOLE_TOKEN)",
+        )
+    except HttpBindError as exc:
+        raise ConsoleStartError(str(exc)) from exc
     _stop_on_signals(stop)
     sock = _bind(settings.host, settings.port)
     try:
@@ -348,7 +442,7 @@ def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) 
     except (ZenohConnectError, ValueError) as exc:  # ValueError: ConfigError of the TLS environment
         sock.close()
         raise ConsoleStartError(str(exc)) from exc
-    console = Console(settings, session)
+    console = Console(settings, session, registry)
     try:
         config = uvicorn.Config(
             console.app(),
@@ -357,6 +451,7 @@ def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) 
             # JPEG does not compress; deflating it only costs both ends CPU.
             ws_per_message_deflate=False,
             timeout_graceful_shutdown=2,
+            **tls,
         )
         server = uvicorn.Server(config)
 
@@ -366,10 +461,12 @@ def run_console(settings: ConsoleSettings, stop: threading.Event | None = None) 
 
         threading.Thread(target=watch_stop, name="console-stop", daemon=True).start()
         log.info(
-            "console for cart %s on http://%s:%d (Zenoh %s)",
+            "console for cart %s on %s://%s:%d (%s; Zenoh %s)",
             settings.cart_id,
+            "https" if tls else "http",
             settings.host,
             settings.port,
+            "operator login" if settings.login_token else "no login: loopback only",
             ", ".join(settings.connect),
         )
         server.run(sockets=[sock])
@@ -387,11 +484,17 @@ def settings_from(
     cart_config: Path | None,
     state_timeout_s: float,
     allowed_hosts: list[str] | None = None,
+    *,
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+    login_token: str = "",
 ) -> ConsoleSettings:
     """Settings from the command line; limits and deadline from the cart's own config file if given.
     Raises ``ConfigError``."""
     if state_timeout_s <= 0:
         raise ConfigError(f"--state-timeout must be positive, not {state_timeout_s}")
+    if login_token and len(login_token) < 16:
+        raise ConfigError("the console's login token must have at least 16 characters (openssl rand -hex 16)")
     edge = load(cart_config, EdgeConfig) if cart_config is not None else None
     return ConsoleSettings(
         cart_id=cart_id or (edge.cart_id if edge else "cart-1"),
@@ -403,7 +506,21 @@ def settings_from(
         limits=edge.kinematics if edge else KinematicsConfig(),
         decision_deadline_s=edge.decision_deadline_s if edge else None,
         limits_source=str(cart_config) if cart_config else "defaults (pass --cart-config for this cart's)",
+        tls_cert=str(tls_cert or ""),
+        tls_key=str(tls_key or ""),
+        login_token=login_token,
     )
+
+
+def read_login_token(path: Path | None, environment: str) -> str:
+    """The token from ``path`` (its first line) or else from ``environment``. Raises ``ConfigError``."""
+    if path is None:
+        return environment.strip()
+    try:
+        lines = path.read_text(encoding="utf-8").strip().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read the login token from {path}: {exc}") from exc
+    return lines[0].strip() if lines else ""
 
 
 def console(
@@ -413,7 +530,10 @@ def console(
     ] = None,
     port: Annotated[int, typer.Option("--port", help="HTTP port of the console page.")] = 8090,
     host: Annotated[
-        str, typer.Option("--host", help="Address to serve on (the console has no login: keep it local).")
+        str,
+        typer.Option(
+            "--host", help="Address to serve on; beyond loopback it needs --tls-cert/--tls-key and a login token."
+        ),
     ] = ("127.0.0.1"),
     connect: Annotated[
         list[str] | None, typer.Option("--connect", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447.")
@@ -428,6 +548,14 @@ def console(
         list[str] | None,
         typer.Option("--allowed-host", help="Another host name the page is opened by (e.g. the cart's name)."),
     ] = None,
+    tls_cert: Annotated[Path | None, typer.Option("--tls-cert", help="PEM certificate: serve HTTPS.")] = None,
+    tls_key: Annotated[Path | None, typer.Option("--tls-key", help="Its PEM key.")] = None,
+    login_token_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--login-token-file", help="File with the operator's login token (default: env BILIVLA_CONSOLE_TOKEN)."
+        ),
+    ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
     """Serve the operator's web console for one cart: live view with overlays, stage and control, estop."""
@@ -437,7 +565,19 @@ def console(
     )
     logging.getLogger("zenoh").setLevel(logging.WARNING)
     try:
-        settings = settings_from(cart_id, host, port, connect, cart_config, state_timeout, allowed_host)
+        token = read_login_token(login_token_file, os.environ.get("BILIVLA_CONSOLE_TOKEN", ""))
+        settings = settings_from(
+            cart_id,
+            host,
+            port,
+            connect,
+            cart_config,
+            state_timeout,
+            allowed_host,
+            tls_cert=tls_cert,
+            tls_key=tls_key,
+            login_token=token,
+        )
         run_console(settings)
     except (ConfigError, ConsoleStartError) as exc:
         typer.echo(f"error: {exc}", err=True)

@@ -53,9 +53,15 @@ function connect() {
     if (typeof ev.data === "string") onText(JSON.parse(ev.data));
     else onFrame(ev.data);
   };
-  socket.onclose = () => {
+  socket.onclose = (ev) => {
     if (ws === socket) ws = null;
     diag.wsOpen = false;
+    if (ev.code === 1008 && ev.reason === "log in first") {
+      // The session is gone (expired, or the token was changed): the login page, not a silent console.
+      notice("LOGGED OUT: log in again (E-STOP here is not delivered meanwhile: use the hardware emergency stop)", true);
+      location.reload();
+      return;
+    }
     render();
     setTimeout(connect, backoffMs);
     backoffMs = Math.min(1000, backoffMs * 2);

@@ -46,6 +46,8 @@ class ConsoleAuth:
             ["reason"],
             registry=registry,
         )
+        for reason in REASONS:  # series at 0 from the start, so increase() sees the first refusal
+            self.failures.labels(reason=reason)
 
     def issue(self, now: float | None = None) -> str:
         expiry = int((time.time() if now is None else now) + self.session_s)

@@ -282,6 +282,10 @@ class FlightRecorder:
             ["outcome"],
             registry=registry,
         )
+        for reason in ("queue_full", "disk_full", "write_error"):  # series at 0 from the start (alerts)
+            self._m_dropped.labels(reason=reason)
+        for outcome in ("recovered", "failed", "no_room"):
+            self._m_recoveries.labels(outcome=outcome)
         # Files to recover, handed from the writer thread to the recovery thread: (path, why unfinished,
         # the open file that holds its shared lock until then, if any).
         self._to_recover: deque[tuple[Path, str, IO[bytes] | None]] = deque()

@@ -64,3 +64,6 @@ class ServerMetrics:
             ["route", "reason"],
             registry=registry,
         )
+        for route in ("inference", "admin"):  # series at 0 from the start, so increase() sees the first
+            for reason in ("missing", "wrong"):
+                self.auth_failures.labels(route=route, reason=reason)

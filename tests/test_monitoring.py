@@ -1,8 +1,10 @@
 """Monitoring: deploy/prometheus (config, alert rules) and deploy/grafana (provisioning, dashboards).
 
 * ``promtool check config|rules`` on the files as committed, and ``promtool test rules`` on each alert;
-* every metric name in a dashboard or rule expression exists in the ``/metrics`` text of a real
-  ``EdgeMetrics`` and ``ServerMetrics`` (so a renamed metric breaks this test, not a dashboard in the OR);
+* every metric name in a dashboard or rule expression, and every ``bilivla_…`` name in README.md and
+  docs/*.md, exists in the ``/metrics`` text of a real ``EdgeMetrics`` with its ``FlightRecorder``,
+  ``ServerMetrics`` and the console's ``ConsoleAuth`` (so a renamed metric breaks this test, not a
+  dashboard, an alert or the runbook in the OR);
 * Debian's real Prometheus on loopback scrapes a running router + model server + edge ``--sim``
   with the template's jobs and relabelling, and answers our series, our rules and every dashboard query.
 
@@ -29,9 +31,10 @@ import yaml
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
+from apps.console_auth import REASONS as CONSOLE_REASON_NAMES
 from edge_agent.metrics import MODE_VALUES, EdgeMetrics
 from model_server.metrics import ServerMetrics
-from services.domain import Action, ControlCommand, FallbackReason, Stage
+from services.domain import Action, ControlCommand, FallbackReason, Mode, Stage
 
 ROOT = Path(__file__).resolve().parents[1]
 PROMETHEUS_YML = ROOT / "deploy/prometheus/prometheus.yml"
@@ -42,6 +45,8 @@ DATASOURCES = GRAFANA / "provisioning/datasources/prometheus.yaml"
 DASHBOARD_PROVIDERS = GRAFANA / "provisioning/dashboards/bilivla.yaml"
 
 EDGE_JOB, SERVER_JOB = "bilivla-edge", "bilivla-server"
+CONSOLE_JOB = "bilivla-console"
+CONSOLE_REASONS = set(CONSOLE_REASON_NAMES)
 # Series Prometheus makes itself, not our exporters.
 PROMETHEUS_SERIES = {"up"}
 
@@ -149,9 +154,15 @@ def all_expressions() -> list[tuple[str, str]]:
     return out
 
 
-def exported_series() -> set[str]:
-    """Sample names of our /metrics text, with one observation on every metric that has labels."""
+def _registries() -> list[CollectorRegistry]:
+    """The edge's (with its recorder), the server's and the console's registries, one observation on
+    every metric that has labels and does not start its series at 0 itself."""
+    from apps.console_auth import ConsoleAuth
+    from edge_agent.config import RecorderConfig
+    from edge_agent.recorder import FlightRecorder
+
     edge = EdgeMetrics(CollectorRegistry(), deadline_s=0.25)
+    FlightRecorder(RecorderConfig(directory="/nonexistent"), "cart", edge.registry)  # never started: no I/O
     edge.decision_latency.observe(0.1)
     edge.fallbacks.labels(reason=FallbackReason.DEADLINE_MISS.value).inc()
     edge.actions.labels(action=Action.FORWARD.value).inc()
@@ -161,10 +172,25 @@ def exported_series() -> set[str]:
     server.e2e_latency.observe(0.05)
     server.requests.labels(outcome="ok").inc()
     server.model_info.info({"name": "reference", "version": "0", "digest": "sha256:0"})
+    console = CollectorRegistry()
+    ConsoleAuth("token", console, session_s=1, secure=False)  # its counters start at 0 for every reason
+    return [edge.registry, server.registry, console]
+
+
+def exported_series() -> set[str]:
+    """Sample names of our /metrics text."""
     names = set()
-    for registry in (edge.registry, server.registry):
+    for registry in _registries():
         for family in text_string_to_metric_families(generate_latest(registry).decode()):
             names |= {sample.name for sample in family.samples}
+    return names
+
+
+def exported_families() -> set[str]:
+    """Metric names as documented: families (``…_seconds``, ``bilivla_server_model``) and samples."""
+    names = exported_series()
+    for registry in _registries():
+        names |= {family.name for family in text_string_to_metric_families(generate_latest(registry).decode())}
     return names
 
 
@@ -220,13 +246,30 @@ def test_every_dashboard_and_rule_metric_is_exported() -> None:
     assert not missing_metrics(expressions, exported_series())
 
 
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+_DOC_METRIC = re.compile(r"\bbilivla_[a-z0-9_]+")
+
+
+def test_every_metric_the_docs_name_is_exported() -> None:
+    exported = exported_families()
+    named = {(path.name, m) for path in DOCS for m in _DOC_METRIC.findall(path.read_text())}
+    assert {m for _, m in named} >= {"bilivla_edge_recorder_alarm", "bilivla_edge_fallback_total"}
+    assert sorted(f"{where}: {m}" for where, m in named if m not in exported) == []
+
+
+def test_the_doc_check_catches_a_wrong_name() -> None:
+    assert "bilivla_edge_recorder_disk_alarm" not in exported_families()  # the name the docs used to give
+
+
 def test_label_values_in_expressions_are_ours() -> None:
     reasons = {r.value for r in FallbackReason}
     actions = {a.value for a in Action}
     for where, expr in all_expressions():
-        assert label_equalities(expr, "reason") <= reasons, where
+        assert label_equalities(expr, "reason") <= reasons | CONSOLE_REASONS, where
+        for alternatives in re.findall(r'\breason\s*=~\s*"([^"]*)"', expr):
+            assert set(alternatives.split("|")) <= reasons, where
         assert label_equalities(expr, "action") <= actions, where
-        assert label_equalities(expr, "job") <= {EDGE_JOB, SERVER_JOB}, where
+        assert label_equalities(expr, "job") <= {EDGE_JOB, SERVER_JOB, CONSOLE_JOB}, where
 
 
 # ---------------------------------------------------------------- Grafana provisioning and dashboards
@@ -298,7 +341,17 @@ def test_promtool_accepts_the_config_and_the_rules() -> None:
         "BiliVLAFallbackRate",
         "BiliVLAFormatFailures",
         "BiliVLAModelVersionChanged",
+        "BiliVLAFaultLatched",
+        "BiliVLADriveFault",
+        "BiliVLACanErrors",
+        "BiliVLAWallContacts",
+        "BiliVLARecorderAlarm",
+        "BiliVLAServerAuthFailures",
+        "BiliVLAConsoleAuthFailures",
     } <= names
+    # The fault alert compares the mode gauge with the exporter's number for FAULT.
+    (fault,) = [expr for name, expr in rule_expressions() if name == "BiliVLAFaultLatched"]
+    assert re.search(r"bilivla_edge_mode\)\s*==\s*(\d+)", fault).group(1) == str(MODE_VALUES[Mode.FAULT])  # type: ignore[union-attr]
 
 
 def _series(metric: str, values: str, **labels: str) -> dict[str, str]:
@@ -325,6 +378,7 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
     c = {**edge, "instance": "cart-c:9101", "cart": "cart-c"}
     gpu1 = {**server, "instance": "gpu-1:9102", "server": "gpu-1"}
     gpu2 = {**server, "instance": "gpu-2:9102", "server": "gpu-2"}
+    console_a = {"job": CONSOLE_JOB, "instance": "cart-a:8090", "cart": "cart-a"}
     # 15 s samples: 60 decisions per sample (4 Hz). Cart a misses 10 % (alert), cart b falls back on
     # wall contact for 33 % (fallback alert, no deadline alert), cart c misses 1.7 % (nothing).
     edge_series = [
@@ -335,6 +389,15 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
         _series("bilivla_edge_steps_total", "0+60x40", **c),
         _series("bilivla_edge_fallback_total", "0+1x40", reason=FallbackReason.DEADLINE_MISS.value, **c),
         _series("up", "1x40", **a),
+        # Safety: cart a latches a fault at 150 s; cart b's drive faults at 150 s (and b backs off the
+        # wall all the time, above); cart c has CAN errors from 300 s and a recorder alarm from 150 s.
+        _series("bilivla_edge_mode", f"1x10 {MODE_VALUES[Mode.FAULT]}x30", **a),
+        _series("bilivla_edge_fallback_total", "0x10 1x30", reason=FallbackReason.DRIVE_FAULT.value, **b),
+        _series("bilivla_edge_can_errors_total", "0x20 3x20", **c),
+        _series("bilivla_edge_recorder_alarm", "0x10 1x30", **c),
+        # Access: wrong tokens from 150 s, one per 15 s, at gpu-2's API and at cart a's console.
+        _series("bilivla_server_auth_failures_total", "0x10 0+1x30", route="inference", reason="wrong", **gpu2),
+        _series("bilivla_console_auth_failures_total", "0x10 0+1x30", reason="wrong_token", **console_a),
     ]
     server_series = [
         # gpu-1 stops answering at 30 s; gpu-2 answers, with 5 % format failures.
@@ -371,6 +434,27 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
                         "eval_time": "8m",
                         "alertname": "BiliVLAFormatFailures",
                         "exp_alerts": [_alert("warning", **gpu2)],
+                    },
+                    {"eval_time": "2m", "alertname": "BiliVLAFaultLatched", "exp_alerts": []},
+                    {"eval_time": "3m", "alertname": "BiliVLAFaultLatched", "exp_alerts": [_alert("critical", **a)]},
+                    {"eval_time": "2m", "alertname": "BiliVLADriveFault", "exp_alerts": []},
+                    {"eval_time": "3m", "alertname": "BiliVLADriveFault", "exp_alerts": [_alert("critical", **b)]},
+                    {"eval_time": "9m", "alertname": "BiliVLADriveFault", "exp_alerts": []},  # 5 min without one
+                    {"eval_time": "4m", "alertname": "BiliVLACanErrors", "exp_alerts": []},
+                    {"eval_time": "6m", "alertname": "BiliVLACanErrors", "exp_alerts": [_alert("warning", **c)]},
+                    {"eval_time": "8m", "alertname": "BiliVLAWallContacts", "exp_alerts": [_alert("warning", **b)]},
+                    {"eval_time": "3m", "alertname": "BiliVLARecorderAlarm", "exp_alerts": []},
+                    {"eval_time": "4m", "alertname": "BiliVLARecorderAlarm", "exp_alerts": [_alert("warning", **c)]},
+                    {"eval_time": "2m", "alertname": "BiliVLAServerAuthFailures", "exp_alerts": []},
+                    {
+                        "eval_time": "5m",
+                        "alertname": "BiliVLAServerAuthFailures",
+                        "exp_alerts": [_alert("warning", **gpu2)],
+                    },
+                    {
+                        "eval_time": "5m",
+                        "alertname": "BiliVLAConsoleAuthFailures",
+                        "exp_alerts": [_alert("warning", **console_a)],
                     },
                 ],
             },

@@ -1,4 +1,5 @@
-# Alerts on the metrics of edge_agent/metrics.py and model_server/metrics.py, grouped by the target labels of prometheus.yml
+# Alerts on the metrics of edge_agent/metrics.py, edge_agent/recorder.py, model_server/metrics.py and
+# apps/console_auth.py, grouped by the target labels of prometheus.yml
 # (job, instance, and cart or server). Check: promtool check rules deploy/prometheus/rules.yml.
 # tests/test_monitoring.py also runs `promtool test rules` on each alert and loads them into a
 # real Prometheus.
@@ -59,6 +60,92 @@ groups:
             Fallbacks of any reason (deadline misses, wall contact, stale frames, format failures …)
             exceed 20 % of the cart's decisions over 5 minutes. See "Fallbacks by reason" on the
             dashboard for which.
+
+  - name: bilivla-safety
+    rules:
+      # bilivla_edge_mode is the supervisor mode as a number (edge_agent/metrics.py MODE_VALUES): 4 = fault.
+      - alert: BiliVLAFaultLatched
+        expr: max by (job, instance, cart) (bilivla_edge_mode) == 4
+        for: 15s
+        labels:
+          severity: critical
+        annotations:
+          summary: "Cart {{ $labels.cart }} has latched a fault and holds: it waits for the operator"
+          description: >-
+            The supervisor of {{ $labels.cart }} is in FAULT: it stopped after repeated fallbacks, a
+            drive fault, a stale camera or an operator-visible error, and nothing moves until the
+            operator resets it. The console shows the fault text; the edge log and the cart's recording
+            say what led to it.
+
+      - alert: BiliVLADriveFault
+        expr: sum by (job, instance, cart) (increase(bilivla_edge_fallback_total{reason="drive_fault"}[5m])) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "Cart {{ $labels.cart }}: a motor drive reported a fault or stopped answering"
+          description: >-
+            The supervisor quick-stopped or held the drives on a drive fault in the last 5 minutes.
+            Check the drive unit's lights and CAN cabling, `docker compose logs edge` (the drive by name
+            and node id) and bilivla_edge_can_errors_total before anyone resets the fault.
+
+      - alert: BiliVLACanErrors
+        expr: sum by (job, instance, cart) (increase(bilivla_edge_can_errors_total[5m])) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "Cart {{ $labels.cart }}: {{ $value }} CAN errors (EMCY or failed sends) in 5 minutes"
+          description: >-
+            The CANopen master saw emergency messages or could not send. Check `ip -details -statistics
+            link show can0` (bus-off, error counters), the termination and the drives' power.
+
+      - alert: BiliVLAWallContacts
+        expr: |
+          sum by (job, instance, cart) (
+            increase(bilivla_edge_fallback_total{reason=~"wall_contact_local|wall_contact_model"}[10m])
+          ) >= 5
+        labels:
+          severity: warning
+        annotations:
+          summary: "Cart {{ $labels.cart }} backed off from the wall {{ $value }} times in 10 minutes"
+          description: >-
+            The scope touched the wall repeatedly (the model said so, or the cart's own detector saw it)
+            and backed off each time. Clinical first: tell the operator, who may pause and reposition by
+            hand. If the view is not against the wall, the detector or the model needs a look.
+
+      - alert: BiliVLARecorderAlarm
+        expr: max by (job, instance, cart) (bilivla_edge_recorder_alarm) == 1
+        for: 1m
+        labels:
+          severity: warning
+        annotations:
+          summary: "Cart {{ $labels.cart }} is not recording (full disk or a write error)"
+          description: >-
+            The flight recorder stopped writing: free space below min_free_bytes, ENOSPC or another
+            write error (the edge log says which). The cart goes on, unrecorded; records are dropped and
+            counted (bilivla_edge_recorder_dropped_total). Free space on the recordings disk; recording
+            resumes by itself and the cut file is recovered.
+
+  - name: bilivla-access
+    rules:
+      - alert: BiliVLAServerAuthFailures
+        expr: sum by (job, instance, server) (increase(bilivla_server_auth_failures_total[10m])) >= 3
+        labels:
+          severity: warning
+        annotations:
+          summary: "Model server {{ $labels.server }} refused {{ $value }} requests for their token in 10 minutes"
+          description: >-
+            Requests to the inference or admin routes came without a token or with a wrong one. A client
+            with a stale token, or someone trying: the server log names each client address.
+
+      - alert: BiliVLAConsoleAuthFailures
+        expr: sum by (job, instance, cart) (increase(bilivla_console_auth_failures_total{reason="wrong_token"}[10m])) >= 3
+        labels:
+          severity: warning
+        annotations:
+          summary: "The console of {{ $labels.cart }} refused {{ $value }} logins in 10 minutes"
+          description: >-
+            Wrong operator tokens at the console's login. The console log names each client address;
+            change the token (every session ends) if someone is guessing.
 
   - name: bilivla-server
     rules:

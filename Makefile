@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
 
-.PHONY: setup demo test test-slow lint bench proto clean images images-check
+.PHONY: setup demo test test-slow lint bench proto clean images images-check lock lock-check
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,14 @@ images: setup
 
 images-check: setup
 	$(PY) scripts/build-images --check-only
+
+## The images' Python dependencies, locked with hashes (deploy/requirements/*.txt) from pyproject.toml.
+lock: setup
+	scripts/lock-requirements
+
+## The committed locks are what scripts/lock-requirements makes today (needs PyPI).
+lock-check: setup
+	$(PY) -m pytest -q tests/test_deploy_files.py -k lock_is_what_the_script_makes
 
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
 bench: setup

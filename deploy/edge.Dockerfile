@@ -17,22 +17,32 @@
 # container. Only CAN adapters that are character devices (slcan on /dev/ttyACM0, PEAK's /dev/pcan*
 # with python-can's pcan interface) are passed with `--device`; the user is in dialout for those.
 # The camera is a device: `--device /dev/video0` (the user is in video).
-ARG BASE_IMAGE=docker.io/library/python:3.11-slim-bookworm
+#
+# The default base is pinned by digest: python:3.11.13-slim-bookworm as its multi-platform index digest
+# sha256:86adf8db… was published (it is the digest pinned for this tag in several public Dockerfiles).
+# NOT verified against Docker Hub from here (no container registry is reachable on the machine this was
+# written on): check it once with `docker buildx imagetools inspect docker.io/library/python:3.11.13-slim-bookworm`
+# (the "Digest:" line) before the first build, and move tag and digest together.
+ARG BASE_IMAGE=docker.io/library/python:3.11.13-slim-bookworm@sha256:86adf8dbadc3d6e82ee5dd2c74bec2e1c2467cdad47886280501df722372d2e1
 
 FROM ${BASE_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
-# Extras of pyproject.toml: the edge agent, and the console's web stack.
-ARG EXTRAS=edge,console
 WORKDIR /src
+# The Python dependencies, locked with hashes (extras edge + console of pyproject.toml, and the build
+# backend): scripts/lock-requirements writes the file, tests/test_deploy_files.py checks it against
+# pyproject.toml. Nothing else is downloaded: the project itself goes in with --no-deps.
+COPY deploy/requirements/edge.txt requirements.txt
+RUN python3 -m venv /opt/bilivla \
+    && /opt/bilivla/bin/pip install --no-cache-dir --require-hashes -r requirements.txt
 COPY pyproject.toml README.md ./
 COPY protos protos
 COPY services services
 COPY apps apps
 COPY edge_agent edge_agent
-RUN python3 -m venv /opt/bilivla \
-    && /opt/bilivla/bin/pip install --no-cache-dir ".[${EXTRAS}]"
+RUN /opt/bilivla/bin/pip install --no-cache-dir --no-deps --no-build-isolation . \
+    && /opt/bilivla/bin/pip check
 
 FROM ${BASE_IMAGE}
 ARG VERSION=0.1.0

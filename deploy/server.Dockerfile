@@ -10,12 +10,17 @@
 # wheels bring their own CUDA libraries; the base supplies the OS and the driver hook-up of the NVIDIA
 # container toolkit). Any Debian or Ubuntu image with apt builds it too (no GPU then).
 # Models are never baked in: the registry is mounted read-only at /models from the host.
-ARG BASE_IMAGE=docker.io/nvidia/cuda:12.8.1-runtime-ubuntu24.04
+#
+# The default base is pinned by digest: nvidia/cuda:12.8.1-runtime-ubuntu24.04 as sha256:ebef3c17… (the
+# digest pinned for this tag in many public Dockerfiles, llama.cpp's among them).
+# NOT verified against Docker Hub from here (no container registry is reachable on the machine this was
+# written on): check it once with `docker buildx imagetools inspect docker.io/nvidia/cuda:12.8.1-runtime-ubuntu24.04`
+# (the "Digest:" line) before the first build, and move tag and digest together.
+ARG BASE_IMAGE=docker.io/nvidia/cuda:12.8.1-runtime-ubuntu24.04@sha256:ebef3c171eeef0298e4eb2e4be843105edf3b8b0ac45e0b43acee358e8046867
 
 FROM ${BASE_IMAGE} AS build
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cu128
-ARG EXTRAS=vla
 ENV DEBIAN_FRONTEND=noninteractive \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -27,16 +32,23 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends python3 python3-venv ca-certificates \
     && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
+# torch first, from the CUDA index (the version pyproject.toml pins). It and the CUDA libraries it brings
+# are pinned by version and index, not by hash: their hashes are those of TORCH_INDEX_URL's wheels,
+# which scripts/lock-requirements cannot read (it locks from PyPI). Then everything else, locked with
+# hashes (extra vla without torch, and the build backend; checked against pyproject.toml by
+# tests/test_deploy_files.py), and the project itself with --no-deps; pip check confirms the torch
+# installed first satisfies what the locked packages require of it.
+COPY deploy/requirements/server.txt requirements.txt
+RUN python3 -m venv /opt/bilivla \
+    && /opt/bilivla/bin/pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}" \
+    && /opt/bilivla/bin/pip install --no-cache-dir --require-hashes --no-deps -r requirements.txt
 COPY pyproject.toml README.md ./
 COPY protos protos
 COPY services services
 COPY apps apps
 COPY model_server model_server
-# torch first, from the CUDA index (the same version pyproject.toml pins); then the project, whose
-# torch requirement that install already satisfies.
-RUN python3 -m venv /opt/bilivla \
-    && /opt/bilivla/bin/pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" "torch==${TORCH_VERSION}" \
-    && /opt/bilivla/bin/pip install --no-cache-dir ".[${EXTRAS}]"
+RUN /opt/bilivla/bin/pip install --no-cache-dir --no-deps --no-build-isolation . \
+    && /opt/bilivla/bin/pip check
 
 FROM ${BASE_IMAGE}
 ARG VERSION=0.1.0

@@ -310,7 +310,11 @@ def test_each_model_server_of_the_pool_is_a_whole_server_with_its_own_identity()
     configs = [load_service_config(COMPOSE_FILES["gpu"], s, service_command(s), ServerConfig) for s in servers.values()]
     assert len({c.server_id for c in configs}) == len({c.http_port for c in configs}) == len(configs) == 2
     assert len({c.pool for c in configs}) == 1, "one pool"
-    assert len({s["environment"]["CUDA_VISIBLE_DEVICES"] for s in servers.values()}) == 2, "one GPU each"
+    # One GPU each, reserved by id (not `count: all`); inside the container it is the only one.
+    devices = [s["deploy"]["resources"]["reservations"]["devices"] for s in servers.values()]
+    assert all(len(d) == 1 and "count" not in d[0] and len(d[0]["device_ids"]) == 1 for d in devices), devices
+    assert len({d[0]["device_ids"][0] for d in devices}) == 2, "one GPU each"
+    assert not any("CUDA_VISIBLE_DEVICES" in s["environment"] for s in servers.values())
     for server, config in zip(servers.values(), configs, strict=True):
         assert server["environment"]["BILIVLA_HTTP_PORT"] == str(config.http_port), "the health check's port"
         assert server["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]

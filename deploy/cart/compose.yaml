@@ -39,7 +39,7 @@ services:
       context: ../..
       dockerfile: deploy/edge.Dockerfile
       args:
-        BASE_IMAGE: ${BILIVLA_EDGE_BASE_IMAGE:-docker.io/library/python:3.11-slim-bookworm}
+        BASE_IMAGE: ${BILIVLA_EDGE_BASE_IMAGE:-docker.io/library/python:3.11.13-slim-bookworm@sha256:86adf8dbadc3d6e82ee5dd2c74bec2e1c2467cdad47886280501df722372d2e1}
     init: true
     # A restarted agent comes back idle and moves only after the operator enables it again; while it is
     # down the drives have quick-stopped on the loss of its CANopen heartbeat.

@@ -40,8 +40,6 @@ x-model-server: &model-server
     BILIVLA_SERVER_ID: gpu-1
     # Also what the image's health check asks for /ready.
     BILIVLA_HTTP_PORT: "9102"
-    # The GPU this server runs on (all are reserved below; this picks one).
-    CUDA_VISIBLE_DEVICES: "0"
     BILIVLA_ADMIN_TOKEN: ${BILIVLA_ADMIN_TOKEN:?set BILIVLA_ADMIN_TOKEN (deploy/gpu/.env) for the HTTP admin API}
   volumes:
     - ${BILIVLA_SERVER_CONFIG:-../server.example.toml}:/etc/bilivla/server.toml:ro
@@ -49,13 +47,23 @@ x-model-server: &model-server
     - ${BILIVLA_MODELS_DIR:-/srv/bilivla/models}:/models:ro
     # Made by `bilivla certs init deploy/certs`; on the GPU box only ca.pem and its own certificates.
     - ${BILIVLA_CERTS_DIR:-../certs}:/etc/bilivla/certs:ro
+  # Its own GPU and only that one (the host's index or UUID, `nvidia-smi -L`): inside the container it is
+  # the only device, so nothing sets CUDA_VISIBLE_DEVICES. The second server reserves another (x-gpu-2).
   deploy:
     resources:
       reservations:
         devices:
           - driver: nvidia
-            count: all
+            device_ids: ["${BILIVLA_GPU_1:-0}"]
             capabilities: [gpu]
+
+x-gpu-2: &gpu-2
+  resources:
+    reservations:
+      devices:
+        - driver: nvidia
+          device_ids: ["${BILIVLA_GPU_2:-1}"]
+          capabilities: [gpu]
 
 services:
   gpu-router:
@@ -77,7 +85,7 @@ services:
       start_period: 10s
 
   model-server-1: *model-server
-  model-server-2: {<<: *model-server, profiles: [second-server], environment: {<<: *server-env, BILIVLA_SERVER_ID: gpu-2, BILIVLA_HTTP_PORT: "9112", CUDA_VISIBLE_DEVICES: "1"}}
+  model-server-2: {<<: *model-server, profiles: [second-server], deploy: *gpu-2, environment: {<<: *server-env, BILIVLA_SERVER_ID: gpu-2, BILIVLA_HTTP_PORT: "9112"}}
 
   prometheus:
     image: ${PROMETHEUS_IMAGE:-docker.io/prom/prometheus:v3.5.0}

@@ -41,7 +41,6 @@ import asyncio
 import contextlib
 import json
 import logging
-import os
 import signal
 import socket
 import struct
@@ -565,7 +564,9 @@ def console(
     )
     logging.getLogger("zenoh").setLevel(logging.WARNING)
     try:
-        token = read_login_token(login_token_file, os.environ.get("BILIVLA_CONSOLE_TOKEN", ""))
+        from apps.env import console_token
+
+        token = read_login_token(login_token_file, console_token())
         settings = settings_from(
             cart_id,
             host,

@@ -14,6 +14,8 @@ TLS_DIR_ENV = "BILIVLA_TLS_DIR"
 TLS_IDENTITY_ENV = "BILIVLA_TLS_IDENTITY"
 # The model server's HTTP admin token, when its config sets none.
 ADMIN_TOKEN_ENV = "BILIVLA_ADMIN_TOKEN"
+# The console's operator login token, when no --login-token-file is given.
+CONSOLE_TOKEN_ENV = "BILIVLA_CONSOLE_TOKEN"
 
 
 def operator_zenoh(connect: list[str] | None) -> ZenohConfig:
@@ -24,3 +26,8 @@ def operator_zenoh(connect: list[str] | None) -> ZenohConfig:
 def admin_token(configured: str) -> str:
     """The server's admin token: the configured one, else the environment's (empty: admin routes 503)."""
     return configured or os.environ.get(ADMIN_TOKEN_ENV, "")
+
+
+def console_token() -> str:
+    """The console's login token from the environment (empty: no login, loopback only)."""
+    return os.environ.get(CONSOLE_TOKEN_ENV, "")

@@ -39,7 +39,7 @@ from edge_agent.camera import Frame  # noqa: E402
 from edge_agent.config import RecorderConfig  # noqa: E402
 from edge_agent.inference import InferenceResult  # noqa: E402
 from edge_agent.recorder import FlightRecorder  # noqa: E402
-from edge_agent.records import StepRecord  # noqa: E402
+from edge_agent.records import StepRecord, StepSource  # noqa: E402
 from edge_agent.supervisor import Command, CommandKind  # noqa: E402
 from protos import pb  # noqa: E402
 from services.codec import encode_jpeg  # noqa: E402
@@ -70,7 +70,15 @@ def prepared_steps(n: int) -> list[Step]:
         )
         result = InferenceResult(None, FallbackReason.DEADLINE_MISS, 0.25, detail="bench", started_mono=now)
         step = StepRecord(
-            "step", 1, seq, Stage.ENTRY_NAVIGATION, command, now, None, result, Frame(image, now, seq), jpeg
+            source=StepSource.STEP,
+            epoch=1,
+            seq=seq,
+            stage=Stage.ENTRY_NAVIGATION,
+            command=command,
+            sent_mono=now,
+            result=result,
+            frame=Frame(image, now, seq),
+            jpeg=jpeg,
         )
         state = pb.EdgeState(
             cart_id="bench", mode=pb.MODE_FALLBACK, seq=seq, steps=seq + 1, state_mono_ns=int(now * 1e9)

@@ -579,15 +579,7 @@ def test_kill_9_loses_at_most_a_second(router_port: int, zsession: SessionFactor
     recorded_steps = max(m.message.steps for m in messages if m.name == "state")
     assert recorded_steps >= last_seen.steps - 4  # 4 Hz: at most a second of steps
     # The CLI reads the unfinished file too.
-    out = subprocess.run(
-        [sys.executable, "-m", "apps.record", "inspect", "--json", str(path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert out.returncode == 0, out.stderr
-    summary = json.loads(out.stdout)
+    summary = _inspect(path)
     assert summary["complete"] is False and summary["steps"] >= 10
     assert summary["held"] == "none" and "ended without a footer (crash or power loss" in summary["ends_early"]
     # The indexed reader refuses the file as the kill left it; `bilivla record recover` makes it open.
@@ -638,6 +630,20 @@ def test_the_next_edge_recovers_what_a_kill_9_left(router_port: int, zsession: S
     assert all(RecordingReader(p).hold.value == "none" for p in _files(directory))
 
 
+def _inspect(path: Path) -> dict[str, Any]:
+    """`bilivla record inspect --json FILE` in its own process, as an engineer runs it."""
+    out = subprocess.run(
+        [sys.executable, "-m", "apps.record", "inspect", "--json", str(path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    summary: dict[str, Any] = json.loads(out.stdout)
+    return summary
+
+
 def _metric(port: int, name: str) -> float:
     """The sum of a metric's samples on an edge's /metrics (NaN while it does not answer yet)."""
     try:
@@ -678,15 +684,7 @@ def test_a_full_disk_never_stops_the_loop(router_port: int, zsession: SessionFac
             assert metric("bilivla_edge_recorder_dropped_total") > 0
             # While the edge runs on, `record inspect` must not say it was stopped (nor that it crashed).
             for path in _files(directory):
-                out = subprocess.run(
-                    [sys.executable, "-m", "apps.record", "inspect", "--json", str(path)],
-                    cwd=ROOT,
-                    capture_output=True,
-                    text=True,
-                    timeout=60,
-                )
-                assert out.returncode == 0, out.stderr
-                said = json.loads(out.stdout)
+                said = _inspect(path)
                 if not said["complete"]:
                     assert said["held"] in ("waiting", "writing"), said
                     assert "stopped without" not in said["ends_early"] and "crash" not in said["ends_early"], said

@@ -2,15 +2,13 @@
 // Env: CONSOLE_URL, SCREENSHOT_DIR. Speaks lib.mjs's protocol: "wait" events at the points where
 // Python acts (kills the console service, restarts it, kills the edge) and checks the edge over Zenoh.
 import path from "node:path";
-import { ask, done, launch, say, until, watchErrors } from "./lib.mjs";
+import { ask, runInBrowser, say, until, watchErrors } from "./lib.mjs";
 
 const url = process.env.CONSOLE_URL;
 const shots = process.env.SCREENSHOT_DIR;
 const MOTION = ["#stage-entry", "#stage-lumen", "#stage-calculus", "#btn-enable", "#btn-resume", "#btn-reset"];
 
-let code = 0;
-const browser = await launch();
-try {
+await runInBrowser(async (browser) => {
   const page = await browser.newPage({ viewport: { width: 1400, height: 980 } });
   const errs = watchErrors(page);
   const status = () => page.evaluate(() => window.__bilivla.status);
@@ -134,11 +132,5 @@ try {
 
   const notices = await page.evaluate(() => window.__bilivla.notices);
   say("result", { browser: browser.version(), errors: errs.errors, expected_errors: errs.expected, notices });
-  if (errs.errors.length) code = 1;
-} catch (err) {
-  say("failed", { error: String(err && err.stack ? err.stack : err) });
-  code = 1;
-} finally {
-  await browser.close();
-}
-done(code);
+  return errs.errors.length ? 1 : 0;
+});

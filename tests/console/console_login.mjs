@@ -1,15 +1,13 @@
 // The console's login in headless Chromium over HTTPS (tests/test_console_login.py drives it).
 // Env: CONSOLE_URL (https://…), SCREENSHOT_DIR, LOGIN_TOKEN. Speaks lib.mjs's protocol.
 import path from "node:path";
-import { ask, done, launch, say, until, watchErrors } from "./lib.mjs";
+import { ask, runInBrowser, say, until, watchErrors } from "./lib.mjs";
 
 const url = process.env.CONSOLE_URL;
 const shots = process.env.SCREENSHOT_DIR;
 const token = process.env.LOGIN_TOKEN;
 
-let code = 0;
-const browser = await launch();
-try {
+await runInBrowser(async (browser) => {
   // The certificate is our own CA's (Python checks the chain against ca.pem); the browser is told to accept it.
   const context = await browser.newContext({ ignoreHTTPSErrors: true, viewport: { width: 1400, height: 980 } });
   const page = await context.newPage();
@@ -54,11 +52,5 @@ try {
   await ask("estop-key");
 
   say("result", { browser: browser.version(), errors: errs.errors, expected_errors: errs.expected });
-  if (errs.errors.length) code = 1;
-} catch (err) {
-  say("failed", { error: String(err && err.stack ? err.stack : err) });
-  code = 1;
-} finally {
-  await browser.close();
-}
-done(code);
+  return errs.errors.length ? 1 : 0;
+});

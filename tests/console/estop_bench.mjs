@@ -2,16 +2,14 @@
 // Env: CONSOLE_URL, REPETITIONS (30), WHILE (autonomous | idle), SCREENSHOT (optional path).
 // Says {"event": "press", rep, t_call_ms, t_event_ms, mode_before} per press (wall-clock ms), then
 // {"event": "result", …} or {"event": "failed", error}.
-import { done, launch, say, until, watchErrors } from "./lib.mjs";
+import { runInBrowser, say, until, watchErrors } from "./lib.mjs";
 
 const url = process.env.CONSOLE_URL;
 const repetitions = Number(process.env.REPETITIONS || 30);
 const mode = process.env.WHILE || "autonomous";
 const modeIs = (...modes) => modes.map((m) => `"${m}"`).join(",");
 
-let code = 0;
-const browser = await launch();
-try {
+await runInBrowser(async (browser) => {
   const page = await browser.newPage({ viewport: { width: 1400, height: 900 } });
   const errs = watchErrors(page);
   const pageMode = () => page.evaluate(() => window.__bilivla.status?.state?.mode ?? null);
@@ -45,11 +43,5 @@ try {
     await waitMode(["idle"], "idle after reset", 5000);
   }
   say("result", { browser: browser.version(), errors: errs.errors });
-  if (errs.errors.length) code = 1;
-} catch (err) {
-  say("failed", { error: String(err && err.stack ? err.stack : err) });
-  code = 1;
-} finally {
-  await browser.close();
-}
-done(code);
+  return errs.errors.length ? 1 : 0;
+});

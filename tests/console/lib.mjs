@@ -79,3 +79,18 @@ export async function until(page, fn, what, timeout = 10_000, arg = null) {
     throw new Error(`timed out after ${timeout} ms waiting for ${what} (page status: ${snap})`);
   }
 }
+
+/** Run `body(browser)` in a launched browser: its result event and exit code, or "failed" with the error. */
+export async function runInBrowser(body) {
+  let code = 0;
+  const browser = await launch();
+  try {
+    code = (await body(browser)) ?? 0;
+  } catch (err) {
+    say("failed", { error: String(err && err.stack ? err.stack : err) });
+    code = 1;
+  } finally {
+    await browser.close();
+  }
+  done(code);
+}

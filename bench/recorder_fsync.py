@@ -34,7 +34,6 @@ sys.path.insert(0, str(ROOT))
 
 from prometheus_client import CollectorRegistry  # noqa: E402
 
-from bench.loop_latency import pct  # noqa: E402
 from edge_agent.camera import Frame  # noqa: E402
 from edge_agent.config import RecorderConfig  # noqa: E402
 from edge_agent.inference import InferenceResult  # noqa: E402
@@ -44,6 +43,7 @@ from edge_agent.supervisor import Command, CommandKind  # noqa: E402
 from protos import pb  # noqa: E402
 from services.codec import encode_jpeg  # noqa: E402
 from services.domain import Action, FallbackReason, Joints, Mode, Stage  # noqa: E402
+from services.stats import percentile  # noqa: E402
 
 Step = tuple[pb.Observation, StepRecord, pb.EdgeState]
 
@@ -142,13 +142,19 @@ def _fsync_samples(registry: CollectorRegistry) -> list[float]:
     return samples
 
 
+def _at(values: list[float], q: float) -> float:
+    value = percentile(values, q)
+    assert value is not None
+    return value
+
+
 def quantiles(values: list[float], digits: int = 1) -> dict[str, float]:
     if not values:
         return {"n": 0}
     return {
         "n": len(values),
-        "p50": round(pct(values, 50), digits),
-        "p99": round(pct(values, 99), digits),
+        "p50": round(_at(values, 50), digits),
+        "p99": round(_at(values, 99), digits),
         "max": round(max(values), digits),
     }
 
@@ -193,7 +199,7 @@ def main() -> None:
             "loop_late_ms": quantiles(block["late_ms"], 3),
             "fsync_upper_bound_ms": quantiles([v * 1000 for v in block["fsync_s"]], 1),
         }
-    fsync_p99_s = pct(samples["fsync"]["fsync_s"], 99) if samples["fsync"]["fsync_s"] else 0.0
+    fsync_p99_s = _at(samples["fsync"]["fsync_s"], 99) if samples["fsync"]["fsync_s"] else 0.0
     result["power_loss_bound_s"] = round(flush_period_s + fsync_p99_s, 3)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -43,7 +43,7 @@ lock: setup
 
 ## The committed locks are what scripts/lock-requirements makes today (needs PyPI).
 lock-check: setup
-	$(PY) -m pytest -q tests/test_deploy_files.py -k lock_is_what_the_script_makes
+	$(PY) -m pytest -q tests/test_image_locks.py -k the_lock_is_what_the_script_makes
 
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
 bench: setup

@@ -75,6 +75,9 @@ class SupervisorConfig:
     max_fallback_steps: int = 4
     # Total insertion retreat allowed in one fallback episode, roller rad.
     max_fallback_retreat_rad: float = 2.0
+    # Wall contacts answered with a retreat in one stage (model-reported or seen locally); the next one
+    # latches a fault (reason wall_contact_limit) instead. Reset by a new stage and by an operator reset.
+    max_wall_contacts_per_stage: int = 12
 
 
 @dataclass

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from services.domain import Mode
+from services.domain import FallbackReason, Mode
 from services.metrics import latency_buckets
 
 MODE_VALUES: dict[Mode, int] = {m: i for i, m in enumerate(Mode)}
@@ -25,6 +25,10 @@ class EdgeMetrics:
             ["reason"],
             registry=registry,
         )
+        # Every reason from 0, so that increase() in an alert sees the first one too (a series that
+        # appears at 1 has no increase).
+        for reason in FallbackReason:
+            self.fallbacks.labels(reason=reason.value)
         self.actions = Counter(
             "bilivla_edge_actions_total", "Actions sent to the drives, by action.", ["action"], registry=registry
         )

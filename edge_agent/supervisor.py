@@ -37,6 +37,9 @@ Rules:
   retreats, or more than ``max_fallback_retreat_rad`` of insertion retreat, is not sent: ``HOLD``,
   fault, reason ``EXHAUSTED``, and a message that says what to check. Executed decisions, RESET and
   ENABLE end an episode; PAUSE / RESUME do not.
+* Wall contacts are bounded per stage too, not only in a row: a wall-contact retreat (model or local)
+  that would be the stage's ``max_wall_contacts_per_stage`` + 1st is not sent: ``HOLD``, fault, reason
+  ``WALL_CONTACT_LIMIT``. A new stage and RESET start the count again; decisions in between do not.
 * Every ``MOVE`` target is ``clamp(setpoint, setpoint + delta(action))`` and becomes the setpoint.
   ``PositionSynced`` (idle only) makes the drives' actual position the setpoint, so that the first
   move after start or a reset is rate-limited from where the endoscope really is; a position
@@ -121,6 +124,10 @@ class SupervisorSettings:
             )
         if s.max_fallback_steps < 0:
             raise ConfigError(f"supervisor.max_fallback_steps must not be negative, not {s.max_fallback_steps}")
+        if s.max_wall_contacts_per_stage < 0:
+            raise ConfigError(
+                f"supervisor.max_wall_contacts_per_stage must not be negative, not {s.max_wall_contacts_per_stage}"
+            )
         if not (math.isfinite(s.max_fallback_retreat_rad) and s.max_fallback_retreat_rad >= 0):
             raise ConfigError(
                 f"supervisor.max_fallback_retreat_rad must be a finite number ≥ 0, not {s.max_fallback_retreat_rad}"
@@ -142,9 +149,11 @@ class SupervisorCounters:
     retreats: int = 0
     # Decisions replaced by a retreat because the local detector reported wall contact.
     overrides: int = 0
+    # Wall-contact retreats sent (model or local), every stage.
+    wall_contacts: int = 0
     # MOVE commands whose target was clamped.
     clamped: int = 0
-    # Faults latched (exhausted fallback, stale camera, drive fault, position out of limits).
+    # Faults latched (exhausted fallback, wall contacts, stale camera, drive fault, position out of limits).
     faults: int = 0
     # Operator controls refused or ignored.
     refused: int = 0
@@ -170,6 +179,8 @@ class SupervisorState:
     # Consecutive retreats of the current fallback episode and their insertion distance, roller rad.
     fallback_steps: int = 0
     fallback_retreat_rad: float = 0.0
+    # Wall-contact retreats sent since the current stage was set (or the last reset).
+    stage_wall_contacts: int = 0
     # Reason of the last fallback, override or fault (EdgeState.last_fallback_reason).
     last_reason: FallbackReason | None = None
     # Operator-readable message of the latched fault ("" when none).
@@ -310,7 +321,9 @@ def transition(
         case Control(command=command):
             return _on_control(state, command)
         case StageChanged(stage=stage):
-            return (state, None) if stage is state.stage else (_invalidate(state, stage=stage), None)
+            if stage is state.stage:
+                return state, None
+            return _invalidate(state, stage=stage, stage_wall_contacts=0), None
         case BeginStep():
             if not state.mode.moves:
                 return state, None
@@ -368,6 +381,7 @@ def _on_control(state: SupervisorState, command: ControlCommand) -> tuple[Superv
                 refused="",
                 fallback_steps=0,
                 fallback_retreat_rad=0.0,
+                stage_wall_contacts=0,
                 last_reason=None,
                 position_synced=False,  # the drives were stopped: re-sync before enable
             )
@@ -450,6 +464,18 @@ def _retreat(
 ) -> tuple[SupervisorState, Command]:
     """One bounded fallback retreat, or HOLD and a latched fault when it would exceed a bound."""
     bounds = settings.supervisor
+    wall = reason.is_wall_contact
+    if wall and state.stage_wall_contacts + 1 > bounds.max_wall_contacts_per_stage:
+        after = _count(
+            _invalidate(
+                state,
+                mode=Mode.FAULT,
+                fault=_wall_contact_limit_message(state, settings),
+                last_reason=FallbackReason.WALL_CONTACT_LIMIT,
+            ),
+            faults=1,
+        )
+        return after, _hold(after, CommandKind.HOLD, FallbackReason.WALL_CONTACT_LIMIT)
     requested = state.setpoint + delta(Action.BACKWARD, settings.kinematics)
     target, clamped = clamp(state.setpoint, requested, settings.kinematics)
     steps = state.fallback_steps + 1
@@ -472,9 +498,11 @@ def _retreat(
             setpoint=target,
             fallback_steps=steps,
             fallback_retreat_rad=retreated,
+            stage_wall_contacts=state.stage_wall_contacts + int(wall),
             last_reason=reason,
         ),
         retreats=1,
+        wall_contacts=int(wall),
         clamped=int(clamped),
     )
     return after, Command(
@@ -492,7 +520,7 @@ def _exhausted_message(state: SupervisorState, reason: FallbackReason, settings:
     bounds = settings.supervisor
     if reason.is_request_failure:
         check = "check the model server"
-    elif reason in (FallbackReason.WALL_CONTACT_MODEL, FallbackReason.WALL_CONTACT_LOCAL):
+    elif reason.is_wall_contact:
         check = "check the endoscope's position against the wall"
     else:
         check = "check the edge agent's log"
@@ -502,6 +530,16 @@ def _exhausted_message(state: SupervisorState, reason: FallbackReason, settings:
         limit = bounds.max_fallback_retreat_rad
         spent += f" and {state.fallback_retreat_rad:.2f} of {limit:.2f} rad of insertion retreat"
     return f"fallback exhausted after {spent} (last: {reason}): {check}, then reset"
+
+
+def _wall_contact_limit_message(state: SupervisorState, settings: SupervisorSettings) -> str:
+    limit = settings.supervisor.max_wall_contacts_per_stage
+    where = state.stage.label if state.stage is not None else "this stage"
+    return (
+        f"wall contact limit: {state.stage_wall_contacts} wall contacts in {where} already (at most {limit} "
+        "per stage), and one more: the endoscope keeps hitting the wall; check its position and the model, "
+        "then reset"
+    )
 
 
 def _latch(

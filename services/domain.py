@@ -143,6 +143,7 @@ class FallbackReason(enum.StrEnum):
     UNACCEPTED_MODEL = "unaccepted_model"  # a valid decision from a model version the cart does not accept
     WALL_CONTACT_MODEL = "wall_contact_model"
     WALL_CONTACT_LOCAL = "wall_contact_local"
+    WALL_CONTACT_LIMIT = "wall_contact_limit"  # too many wall contacts in one stage: a latched fault
     CAMERA_STALE = "camera_stale"
     EXHAUSTED = "exhausted"
     DRIVE_FAULT = "drive_fault"
@@ -152,6 +153,12 @@ class FallbackReason(enum.StrEnum):
         """Whether only a model request can end with this reason (the command answering it is that
         request's step): no valid decision by the deadline, for whatever cause."""
         return self in _REQUEST_FAILURES
+
+    @property
+    def is_wall_contact(self) -> bool:
+        """Whether this is a retreat from a wall contact (the model's label or the local detector): the
+        retreats bounded per stage by supervisor.max_wall_contacts_per_stage."""
+        return self in (FallbackReason.WALL_CONTACT_MODEL, FallbackReason.WALL_CONTACT_LOCAL)
 
 
 _REQUEST_FAILURES = frozenset(

@@ -348,6 +348,7 @@ def test_promtool_accepts_the_config_and_the_rules() -> None:
         "BiliVLARecorderAlarm",
         "BiliVLAServerAuthFailures",
         "BiliVLAConsoleAuthFailures",
+        "BiliVLAWallContactLimit",
     } <= names
     # The fault alert compares the mode gauge with the exporter's number for FAULT.
     (fault,) = [expr for name, expr in rule_expressions() if name == "BiliVLAFaultLatched"]
@@ -398,6 +399,9 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
         # Access: wrong tokens from 150 s, one per 15 s, at gpu-2's API and at cart a's console.
         _series("bilivla_server_auth_failures_total", "0x10 0+1x30", route="inference", reason="wrong", **gpu2),
         _series("bilivla_console_auth_failures_total", "0x10 0+1x30", reason="wrong_token", **console_a),
+        # Cart a latches the wall-contact limit at 2m15s; cart b never does.
+        _series("bilivla_edge_fallback_total", "0x8 1x31", reason=FallbackReason.WALL_CONTACT_LIMIT.value, **a),
+        _series("bilivla_edge_fallback_total", "0x40", reason=FallbackReason.WALL_CONTACT_LIMIT.value, **b),
     ]
     server_series = [
         # gpu-1 stops answering at 30 s; gpu-2 answers, with 5 % format failures.
@@ -430,6 +434,14 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
                         "exp_alerts": [_alert("warning", **a)],
                     },
                     {"eval_time": "8m", "alertname": "BiliVLAFallbackRate", "exp_alerts": [_alert("warning", **b)]},
+                    {"eval_time": "2m", "alertname": "BiliVLAWallContactLimit", "exp_alerts": []},
+                    {
+                        "eval_time": "3m",
+                        "alertname": "BiliVLAWallContactLimit",
+                        "exp_alerts": [_alert("critical", **a)],
+                    },
+                    # Five minutes on, the window no longer holds the increase (the cart's mode still shows it).
+                    {"eval_time": "9m", "alertname": "BiliVLAWallContactLimit", "exp_alerts": []},
                     {
                         "eval_time": "8m",
                         "alertname": "BiliVLAFormatFailures",

@@ -109,7 +109,8 @@ LEFT_UP, RIGHT, UP, FWD, BACK, STOP = (
     Action.BACKWARD,
     Action.STOP,
 )
-WALL_M, WALL_L = R.WALL_CONTACT_MODEL, R.WALL_CONTACT_LOCAL
+WALL_M, WALL_L, WALL_LIMIT = R.WALL_CONTACT_MODEL, R.WALL_CONTACT_LOCAL, R.WALL_CONTACT_LIMIT
+WC = SETTINGS.supervisor.max_wall_contacts_per_stage
 LUMEN = StageChanged(Stage.LUMEN_TRAVERSAL)
 EMCY = DriveFault("bend X: EMCY 0x8130")
 ALL_BUT_ESTOP = (AU, FB, PA, ID, FT)
@@ -180,6 +181,18 @@ TABLE: list[Row] = [
      R.EXHAUSTED),
     ("last-allowed-retreat", make(FB, fallback_steps=3, fallback_retreat_rad=1.2), failed(), FB, MOVE, BACK,
      R.DEADLINE_MISS),
+    # --- wall contacts bounded per stage, whatever came in between
+    ("wall-limit-model-label", make(AU, stage_wall_contacts=WC), decision(BACK, WHOLE_IMAGE), FT, HOLD, None,
+     WALL_LIMIT),
+    ("wall-limit-model-target", make(AU, stage_wall_contacts=WC), decision(FWD, target=Target.WALL), FT, HOLD,
+     None, WALL_LIMIT),
+    ("wall-limit-local", make(AU, stage_wall_contacts=WC), WallContactChanged(True), FT, HOLD, None, WALL_LIMIT),
+    ("wall-limit-local-override", make(FB, wall_contact=True, stage_wall_contacts=WC), decision(FWD), FT, HOLD,
+     None, WALL_LIMIT),
+    ("wall-last-allowed", make(AU, stage_wall_contacts=WC - 1), WallContactChanged(True), FB, MOVE, BACK, WALL_L),
+    ("wall-limit-other-failures-retreat", make(AU, stage_wall_contacts=WC), failed(), FB, MOVE, BACK,
+     R.DEADLINE_MISS),
+    ("wall-limit-decisions-execute", make(AU, stage_wall_contacts=WC), decision(FWD), AU, MOVE, FWD, None),
     # --- the local wall-contact detector
     ("local-wall-autonomous", make(AU), WallContactChanged(True), FB, MOVE, BACK, WALL_L),
     ("local-wall-fallback", make(FB), WallContactChanged(True), FB, MOVE, BACK, WALL_L),
@@ -395,6 +408,61 @@ def test_zero_allowed_retreats_fault_at_the_first_failure() -> None:
     assert after.mode is FT
 
 
+def wall_contact(state: SupervisorState) -> tuple[SupervisorState, Command | None]:
+    """One contact seen by the local detector, then cleared, then a good decision (ends the episode)."""
+    state, command = transition(state, WallContactChanged(True), SETTINGS)
+    if state.mode is FT:
+        return state, command
+    state, _ = transition(state, WallContactChanged(False), SETTINGS)
+    state, _ = transition(state, BeginStep(), SETTINGS)
+    assert state.outstanding is not None
+    state, _ = transition(
+        state, decision(Action.FORWARD, epoch=state.outstanding[0], seq=state.outstanding[1]), SETTINGS
+    )
+    return state, command
+
+
+def test_wall_contacts_are_bounded_per_stage_not_only_in_a_row() -> None:
+    """The weak model of the issue: 36 contacts in one 50-step trial, each followed by a good step, so
+    that the consecutive-retreat bound never fires. The per-stage bound does, at contact WC + 1."""
+    state = make(AU, outstanding=None)
+    for n in range(1, WC + 1):
+        state, command = wall_contact(state)
+        assert command is not None and (command.kind, command.reason) == (MOVE, WALL_L)
+        assert (state.mode, state.stage_wall_contacts, state.fallback_steps) == (AU, n, 0)
+    setpoint = state.setpoint
+    state, command = wall_contact(state)
+    assert command == Command(
+        kind=HOLD, action=None, target=setpoint, requested=setpoint, clamped=False, reason=WALL_LIMIT, mode=FT
+    )
+    assert state.mode is FT and state.last_reason is WALL_LIMIT
+    assert state.fault == (
+        f"wall contact limit: {WC} wall contacts in entry navigation already (at most {WC} per stage), and one "
+        "more: the endoscope keeps hitting the wall; check its position and the model, then reset"
+    )
+    assert (state.counters.wall_contacts, state.counters.faults) == (WC, 1)
+
+
+def test_the_wall_contact_count_restarts_with_a_stage_and_a_reset_only() -> None:
+    state = make(AU, stage_wall_contacts=5)
+    for event in (PAUSE, RESUME, decision(Action.LEFT), StageChanged(Stage.ENTRY_NAVIGATION)):
+        state, _ = transition(state, event, SETTINGS)
+        assert state.stage_wall_contacts == 5, event
+    state, _ = transition(state, StageChanged(Stage.LUMEN_TRAVERSAL), SETTINGS)
+    assert state.stage_wall_contacts == 0
+    state, _ = transition(make(FT, stage_wall_contacts=WC), RESET, SETTINGS)
+    assert (state.mode, state.stage_wall_contacts) == (ID, 0)
+    # Model-reported contacts count as much as the local detector's.
+    state, _ = transition(make(AU), decision(BACK, WHOLE_IMAGE), SETTINGS)
+    assert state.stage_wall_contacts == 1
+
+
+def test_zero_allowed_wall_contacts_fault_at_the_first() -> None:
+    none = SupervisorSettings(supervisor=SupervisorConfig(max_wall_contacts_per_stage=0))
+    after, command = transition(make(AU), WallContactChanged(True), none)
+    assert command is not None and (command.kind, command.reason, after.mode) == (HOLD, WALL_LIMIT, FT)
+
+
 def test_a_valid_decision_ends_the_fallback_episode() -> None:
     state, _ = transition(make(FB, fallback_steps=3, fallback_retreat_rad=1.2), decision(Action.LEFT), SETTINGS)
     assert (state.mode, state.fallback_steps, state.fallback_retreat_rad) == (AU, 0, 0.0)
@@ -500,6 +568,7 @@ def test_unknown_events_are_a_type_error() -> None:
             "max_fallback_steps must not be negative",
         ),
         (KinematicsConfig(), SupervisorConfig(max_fallback_retreat_rad=math.inf), "max_fallback_retreat_rad"),
+        (KinematicsConfig(), SupervisorConfig(max_wall_contacts_per_stage=-1), "max_wall_contacts_per_stage"),
     ],
 )
 def test_settings_refuse_meaningless_bounds(
@@ -581,7 +650,7 @@ def test_no_move_reaches_a_listener_after_a_concurrent_estop() -> None:
     # Bounds wide enough that the hammering below never exhausts the fallback before the estop.
     roomy = SupervisorSettings(
         KinematicsConfig(theta_z_min_rad=-1e6),
-        SupervisorConfig(max_fallback_steps=10**9, max_fallback_retreat_rad=1e9),
+        SupervisorConfig(max_fallback_steps=10**9, max_fallback_retreat_rad=1e9, max_wall_contacts_per_stage=10**9),
     )
     sent: list[Command] = []
 
@@ -639,7 +708,7 @@ settings_strategy = st.one_of(
                 theta_z_max_rad=1.0,
                 max_step_rad=0.05,
             ),
-            SupervisorConfig(max_fallback_steps=3, max_fallback_retreat_rad=0.7),
+            SupervisorConfig(max_fallback_steps=3, max_fallback_retreat_rad=0.7, max_wall_contacts_per_stage=2),
         )
     ),
     st.builds(
@@ -649,6 +718,7 @@ settings_strategy = st.one_of(
             SupervisorConfig,
             max_fallback_steps=st.integers(0, 6),
             max_fallback_retreat_rad=st.floats(0.0, 3.0),
+            max_wall_contacts_per_stage=st.integers(0, 5),
         ),
     ),
 )
@@ -675,6 +745,7 @@ class SupervisorMachine(RuleBasedStateMachine):
         self.latched = False
         self.reset_since_latch = False
         self.consecutive_retreats = 0
+        self.stage_contacts = 0
 
     # -- rules: every event, with random epochs and seqs. Rules are drawn about equally often, so the
     # faults share one rule and the model step has its own: runs spend most steps where things move.
@@ -812,6 +883,17 @@ class SupervisorMachine(RuleBasedStateMachine):
             self.consecutive_retreats = 0
         assert self.consecutive_retreats == after.fallback_steps <= bounds.max_fallback_steps
         assert after.fallback_retreat_rad <= bounds.max_fallback_retreat_rad + 1e-9
+        # Wall-contact retreats never exceed the bound of the stage, however they are spread out.
+        if moved and command is not None and command.reason is not None and command.reason.is_wall_contact:
+            self.stage_contacts += 1
+        elif (isinstance(event, StageChanged) and event.stage is not before.stage) or (
+            isinstance(event, Control) and event.command is ControlCommand.RESET and after.mode is Mode.IDLE
+        ):
+            self.stage_contacts = 0
+        assert self.stage_contacts == after.stage_wall_contacts <= bounds.max_wall_contacts_per_stage
+        # (RequestFailed with any reason is drawn too; only the supervisor's own latch is judged here.)
+        if after.mode is Mode.FAULT and before.mode is not Mode.FAULT and after.last_reason is WALL_LIMIT:
+            assert before.stage_wall_contacts == bounds.max_wall_contacts_per_stage
 
         # Bookkeeping for the latch invariant.
         if after.mode in (Mode.FAULT, Mode.ESTOP):

@@ -112,6 +112,18 @@ groups:
             and backed off each time. Clinical first: tell the operator, who may pause and reposition by
             hand. If the view is not against the wall, the detector or the model needs a look.
 
+      - alert: BiliVLAWallContactLimit
+        expr: sum by (job, instance, cart) (increase(bilivla_edge_fallback_total{reason="wall_contact_limit"}[5m])) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "Cart {{ $labels.cart }} stopped: too many wall contacts in one stage"
+          description: >-
+            The supervisor answered more wall contacts in one stage than supervisor.max_wall_contacts_per_stage
+            allows and latched a fault (reason wall_contact_limit): the endoscope keeps hitting the wall.
+            The cart holds until an operator resets it. Check the endoscope's position, the stage, and the
+            model version the cart runs (a weak or wrong adapter?).
+
       - alert: BiliVLARecorderAlarm
         expr: max by (job, instance, cart) (bilivla_edge_recorder_alarm) == 1
         for: 1m

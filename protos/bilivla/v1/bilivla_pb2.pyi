@@ -63,6 +63,7 @@ class FallbackReason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     FALLBACK_SERVER_ERROR: _ClassVar[FallbackReason]
     FALLBACK_DRIVE_FAULT: _ClassVar[FallbackReason]
     FALLBACK_UNACCEPTED_MODEL: _ClassVar[FallbackReason]
+    FALLBACK_WALL_CONTACT_LIMIT: _ClassVar[FallbackReason]
 
 class DecisionStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -141,6 +142,7 @@ FALLBACK_EXHAUSTED: FallbackReason
 FALLBACK_SERVER_ERROR: FallbackReason
 FALLBACK_DRIVE_FAULT: FallbackReason
 FALLBACK_UNACCEPTED_MODEL: FallbackReason
+FALLBACK_WALL_CONTACT_LIMIT: FallbackReason
 DECISION_STATUS_UNSPECIFIED: DecisionStatus
 DECISION_OK: DecisionStatus
 DECISION_FORMAT_FAILURE: DecisionStatus

@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
 
-.PHONY: setup demo test test-slow lint bench proto clean images images-check lock lock-check
+.PHONY: setup demo test test-slow lint bench soak proto clean images images-check lock lock-check
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -54,6 +54,11 @@ bench: setup
 	$(PY) -m bench.train_learning --out artifacts/bench/train_learning.json
 	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
 	$(PY) bench/recorder_fsync.py --out artifacts/bench/recorder_fsync.json
+
+## False trips of the drives' heartbeat watch with no fault injected (docs/deploy.md); MINUTES=30 by default.
+MINUTES ?= 30
+soak: setup
+	$(PY) bench/heartbeat_soak.py --minutes $(MINUTES) --out artifacts/bench/heartbeat_soak.json
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

@@ -65,6 +65,19 @@ def _joints(j: pb.JointState) -> dict[str, float]:
     return {"theta_x": j.theta_x, "theta_y": j.theta_y, "theta_z": j.theta_z}
 
 
+def _drive(d: pb.DriveReport) -> dict[str, Any]:
+    state = pb.DrivePowerState.Name(d.state).removeprefix("DRIVE_STATE_").replace("_", " ")
+    return {
+        "node_id": d.node_id,
+        "label": d.label,
+        "state": None if d.state == pb.DRIVE_STATE_UNKNOWN else state,  # None: no fresh statusword
+        "position_known": d.position_known,
+        "heartbeat_age_s": d.heartbeat_age_s if d.heartbeat_age_s >= 0 else None,
+        "nmt_state": d.nmt_state or None,
+        "quick_stop_option": d.quick_stop_option,
+    }
+
+
 def _model(m: pb.ModelRef) -> dict[str, str] | None:
     return {"name": m.name, "version": m.version, "digest": m.digest} if m.name else None
 
@@ -84,7 +97,9 @@ def state_json(s: pb.EdgeState) -> dict[str, Any]:
         "seq": s.seq,
         "steps": s.steps,
         "setpoint": _joints(s.joints),
-        "actual": _joints(s.joints_actual),
+        # None: a drive's position report is not fresh, the actual position is unknown (never shown as 0).
+        "actual": _joints(s.joints_actual) if s.joints_actual_known else None,
+        "drives": [_drive(d) for d in s.drives],
     }
 
 

@@ -49,11 +49,12 @@ class DemoOptions:
     edge_args: list[str] = field(default_factory=list)
 
 
-# The simulated drives and the CANopen master share one Python process (and, in CI, two cores with
-# the router, the server and the test runner), so the heartbeat watch is given a 100 ms period
-# (quick stop after 300 ms of silence) instead of a real cart's 50 ms, where the heartbeat comes
-# from the kernel and the watch from the drive's firmware; each configuration SDO gets 1 s, not 0.3 s.
-SIM_CAN_ARGS = ["--set", "can.heartbeat_period_s=0.1", "--set", "can.sdo_timeout_s=1.0"]
+# The simulated drives share the edge's process (and, in CI, two cores with the router, the server and
+# the test runner): each configuration SDO gets 1 s, not 0.3 s. The heartbeat is the cart's own default
+# (100 ms, docs/deploy.md): the cause of the false trips the demo once saw at 50 ms was the master's
+# heartbeat waiting for Python's interpreter lock behind a descheduled thread, and the edge process now
+# runs every thread at a real-time priority (services/realtime.py).
+SIM_CAN_ARGS = ["--set", "can.sdo_timeout_s=1.0"]
 
 
 class _Watcher:

@@ -20,7 +20,7 @@ from edge_agent.agent import EdgeAgent
 from edge_agent.camera import CameraError, CameraSource, open_camera
 from edge_agent.config import EdgeConfig
 from edge_agent.metrics import MODE_VALUES, EdgeMetrics
-from edge_agent.motors import CanopenMotorBus, MotorError
+from edge_agent.motors import CanopenMotorBus, DriveFaultError, DriveFaultKind, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord
 from edge_agent.supervisor import Supervisor
 from edge_agent.telemetry import MetricsSubscriber, ZenohTelemetry
@@ -28,6 +28,7 @@ from protos import pb
 from services import keys
 from services.domain import Stage
 from services.metrics import serve_metrics
+from services.realtime import freeze_startup_objects, make_current_thread_realtime
 from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
 from services.zenoh_session import ZenohConnectError, open_session
 
@@ -117,6 +118,13 @@ def check_cart_devices(config: EdgeConfig) -> None:
         )
 
 
+def count_drive_fault(metrics: EdgeMetrics, fault: DriveFaultError) -> None:
+    """A fault listener of the motor bus: the fault in ``bilivla_edge_drive_faults_total`` (by node and
+    kind) and in ``bilivla_edge_can_errors_total``."""
+    metrics.drive_faults.labels(node=str(fault.node_id or "master"), kind=fault.kind.value).inc()
+    metrics.can_errors.inc()
+
+
 def build_edge(
     config: EdgeConfig,
     session: zenoh.Session,
@@ -162,6 +170,10 @@ def build_edge(
         except CameraError as exc:
             raise EdgeStartError(str(exc)) from exc
     motors = CanopenMotorBus(config.can)
+    metrics.expect_drive_faults(
+        [*(str(d.node_id) for d in config.can.drives), "master"], [kind.value for kind in DriveFaultKind]
+    )
+    motors.add_fault_listener(lambda fault: count_drive_fault(metrics, fault))
     supervisor = Supervisor.from_config(config)
     # The mode gauge follows every transition, not only those that command the drives.
     supervisor.add_listener(lambda t: metrics.mode.set(MODE_VALUES[t.after.mode]))
@@ -208,6 +220,8 @@ def run_edge(config: EdgeConfig, stop: threading.Event, sim: SimOptions | None =
     """Run the edge until ``stop`` is set. Raises ``EdgeStartError`` naming what failed."""
     if sim is None:
         check_cart_devices(config)  # before anything is opened
+    # Before any thread starts: every thread of this process inherits it (services/realtime.py).
+    make_current_thread_realtime(config.process_realtime_priority, "the edge process")
     try:
         session = open_session(config.zenoh)
     except ZenohConnectError as exc:
@@ -222,6 +236,7 @@ def run_edge(config: EdgeConfig, stop: threading.Event, sim: SimOptions | None =
             process.agent.start()
         except (MotorError, CameraError) as exc:
             raise EdgeStartError(str(exc)) from exc
+        freeze_startup_objects()  # no collector pause over what start-up built (services/realtime.py)
         if config.metrics_port:
             http, _ = serve_metrics(process.registry, config.metrics_host, config.metrics_port)
         stop.wait()

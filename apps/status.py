@@ -95,19 +95,35 @@ def render(snap: dict[str, Any]) -> Group:
     if not snap["fallbacks"]:
         fallbacks.add_row("none", "")
 
+    drives = state.get("drives") or []
+    if drives:
+        head.add_row("drives", _drives_line(drives))
     joints = Table(title="motor angles (rad)", title_justify="left")
     for column in ("joint", "set-point", "actual", "limits", ""):
         joints.add_column(column, justify="right" if column in ("set-point", "actual") else "left")
+    actual = state["actual"]  # None: not fresh, unknown
     for key, label in (("theta_x", "bend X"), ("theta_y", "bend Y"), ("theta_z", "insertion")):
         lo, hi = snap["limits"][key]
         joints.add_row(
             label,
             f"{state['setpoint'][key]:+.3f}",
-            f"{state['actual'][key]:+.3f}",
+            f"{actual[key]:+.3f}" if actual is not None else Text("unknown", style="bold red"),
             f"[{lo:+.2f}, {hi:+.2f}]",
-            limit_bar(state["actual"][key], lo, hi),
+            limit_bar(actual[key] if actual is not None else state["setpoint"][key], lo, hi),
         )
     return Group(head, fallbacks, joints)
+
+
+def _drives_line(drives: list[dict[str, Any]]) -> Text:
+    """One word per drive: its CiA 402 state, red unless OPERATION ENABLED, "unknown" when not fresh."""
+    line = Text()
+    for i, drive in enumerate(drives):
+        state = drive["state"] or "unknown"
+        if not drive["position_known"]:
+            state += ", position unknown"
+        line.append(("  " if i else "") + f"{drive['node_id']}: ")
+        line.append(state, style="green" if state == "OPERATION ENABLED" else "bold red")
+    return line
 
 
 def status(

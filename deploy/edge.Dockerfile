@@ -66,6 +66,10 @@ ENV PATH=/opt/bilivla/bin:$PATH \
 RUN python3 -c "import importlib.util as u, edge_agent.agent, edge_agent.motors, edge_agent.recorder, apps.cli, apps.console, fastapi, uvicorn; bad = [m for m in ('torch', 'transformers', 'peft', 'model_server', 'sim') if u.find_spec(m)]; assert not bad, bad" \
     && bilivla --help > /dev/null \
     && bilivla edge --help > /dev/null
+# Runs as uid 10001. Its CAN heartbeat and receive threads ask for SCHED_FIFO 20 and every other thread
+# for SCHED_FIFO 1 (EdgeConfig.process_realtime_priority): give the container an rtprio limit of 20
+# (`--ulimit rtprio=20:20`, deploy/cart/compose.yaml); without it the agent logs the refusal and runs at
+# normal priority, with the heartbeat margins of docs/deploy.md only on an idle cart computer.
 USER 10001:10001
 WORKDIR /var/lib/bilivla
 # 9101: the edge's /metrics (EdgeConfig.metrics_port); 8090: the operator console (loopback only).

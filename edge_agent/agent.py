@@ -6,7 +6,15 @@ Three sources of events reach the supervisor, each on its own thread:
   decision or the failure → supervisor → drives;
 * the camera thread at the camera rate: the local wall-contact detector, so contact reaches the
   drives within one frame, whatever the model server is doing;
-* Zenoh subscribers for the operator's StageCommand and Control, and the drives' EMCY.
+* Zenoh subscribers for the operator's StageCommand and Control;
+* the motor bus's faults (EMCY, a drive that left OPERATION ENABLED, a silent drive, the edge's own
+  heartbeat gap), queued by its threads and handed to the supervisor by the agent's ``drive-events``
+  thread, so that the CAN threads never wait for the supervisor's lock.
+
+Before anything else in a step that may move, the loop asks the drives (``MotorBus.check_ready``):
+after the edge was frozen, the drives have quick-stopped on its heartbeat, and what the loop must latch
+is that, named by the drives, not the stale camera frame it finds next. A command the drives refuse is
+reported the same way: the motor bus is asked for the root cause before the fault is latched.
 
 ``_act`` is the only place that turns an event into motion: it holds one lock around "supervisor
 decides" and "drives receive", so commands reach the bus in the order the supervisor produced them.
@@ -18,6 +26,7 @@ loop publishes nothing itself.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -29,7 +38,7 @@ from google.protobuf.message import DecodeError, Message
 from edge_agent.camera import CameraSource, CameraStaleError, Frame
 from edge_agent.config import EdgeConfig
 from edge_agent.inference import InferenceClient, InferenceResult
-from edge_agent.motors import MotorBus, MotorError
+from edge_agent.motors import DriveFaultError, MotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord, StepSource
 from edge_agent.supervisor import (
     CameraStale,
@@ -89,6 +98,9 @@ class EdgeAgent:
         self._act_lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        # Drive faults and refused commands, from the CAN threads and from _act, for _drive_events.
+        self._drive_problems: queue.SimpleQueue[MotorError | None] = queue.SimpleQueue()
+        self._drive_thread: threading.Thread | None = None
         self._wall_contact = False
         self._instruction = ""
         self._client: InferenceClient | None = None
@@ -99,12 +111,14 @@ class EdgeAgent:
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
         cfg = self.config
+        self._drive_thread = threading.Thread(target=self._drive_events, name="drive-events", daemon=True)
+        self._drive_thread.start()
+        self.motors.add_fault_listener(self._drive_problems.put)
         self.motors.connect()
         self.motors.enable()
         # The supervisor's set-point starts where the drives really are, so the first command is
         # rate-limited from the true position (autonomy is refused until this is known).
         self._act(PositionSynced(self.motors.actual_joints()), StepSource.DRIVE)
-        self.motors.add_fault_listener(self._on_drive_fault)
         self.camera.add_listener(self._on_frame)
         self.camera.start()
         # Nothing is offered to operators before the camera delivers: autonomy must never start blind.
@@ -139,6 +153,10 @@ class EdgeAgent:
             self._client = None
         self.camera.stop()
         self.motors.close()
+        self._drive_problems.put(None)
+        if self._drive_thread is not None:
+            self._drive_thread.join(timeout=5.0)
+            self._drive_thread = None
 
     # ---------------------------------------------------------------- events
     def _act(
@@ -151,18 +169,27 @@ class EdgeAgent:
     ) -> Command | None:
         """Supervisor decides and the drives receive, under one lock."""
         with self._act_lock:
-            before = self.supervisor.state.mode
+            before_state = self.supervisor.state
+            before = before_state.mode
             command = self.supervisor.handle(event)
             sent = time.monotonic()
             if self.supervisor.state.mode is Mode.AUTONOMOUS and before is not Mode.AUTONOMOUS:
-                self._enable_drives()  # after an estop the drives are still quick-stopped
+                refused = self._enable_drives()  # after an estop the drives are still quick-stopped
+                if refused is not None:  # latched at once: nothing may run on drives that are not enabled
+                    event, source = DriveFault(str(refused)), StepSource.DRIVE
+                    command = self.supervisor.handle(event)
             if command is not None:
                 self._execute(command)
             state = self.supervisor.state
             if state.mode is Mode.IDLE and not state.position_synced and not isinstance(event, PositionSynced):
-                # After a reset the drives may have been moved by hand: learn where they are.
-                self.supervisor.handle(PositionSynced(self._actual_joints()))
-                state = self.supervisor.state
+                # After a reset the drives may have been moved by hand: learn where they are (an
+                # unknown position stays unsynced, and enable is refused until it is known).
+                actual = self._actual_joints()
+                if actual is not None:
+                    self.supervisor.handle(PositionSynced(actual))
+                    state = self.supervisor.state
+        if state.mode is Mode.FAULT and (before is not Mode.FAULT or state.fault != before_state.fault):
+            log.error("fault latched (%s): %s", state.last_reason, state.fault)
         if command is not None:
             step = StepRecord(
                 source=source,
@@ -180,16 +207,18 @@ class EdgeAgent:
         self._publish_state()
         return command
 
-    def _enable_drives(self) -> None:
+    def _enable_drives(self) -> MotorError | None:
         """Bring quick-stopped drives back to OPERATION ENABLED (holding where they are) when the
-        operator enables autonomy again after an estop and a reset; a refusal latches a drive fault."""
+        operator enables autonomy again after an estop and a reset (the only place after start that
+        enables a drive); returns the refusal, which the caller latches."""
         if self.motors.enabled:
-            return
+            return None
         try:
             self.motors.enable()
         except MotorError as exc:
             log.error("drives could not be enabled: %s", exc)
-            threading.Thread(target=self._act, args=(DriveFault(str(exc)), StepSource.DRIVE), daemon=True).start()
+            return exc
+        return None
 
     def _execute(self, command: Command) -> None:
         try:
@@ -201,11 +230,28 @@ class EdgeAgent:
                 self.motors.hold()
         except MotorError as exc:
             log.error("drives refused a command: %s", exc)
-            # Report it to the supervisor outside the lock holder's call chain: it latches a fault.
-            threading.Thread(target=self._act, args=(DriveFault(str(exc)), StepSource.DRIVE), daemon=True).start()
+            # Reported to the supervisor outside the lock holder's call chain: it latches a fault.
+            self._drive_problems.put(exc)
 
-    def _on_drive_fault(self, fault: Exception) -> None:
-        self._act(DriveFault(str(fault)), StepSource.DRIVE)
+    def _drive_events(self) -> None:
+        """Hands what the drives said (faults, refusals) to the supervisor, one at a time."""
+        while (problem := self._drive_problems.get()) is not None:
+            if not isinstance(problem, DriveFaultError):
+                # A refusal is a symptom (reports not fresh, not enabled): the drives' own word on why
+                # may still be on its way, e.g. the backlog read after the edge was frozen.
+                problem = self._root_cause(problem)
+            self._act(DriveFault(str(problem)), StepSource.DRIVE)
+
+    def _root_cause(self, symptom: MotorError) -> MotorError:
+        """The drives' own word on why a command was refused (a fault they report, waited for while
+        their reports are not fresh), else the refusal itself."""
+        try:
+            self.motors.check_ready()
+        except DriveFaultError as cause:
+            return cause
+        except MotorError:
+            pass
+        return symptom
 
     def _on_frame(self, frame: Frame) -> None:
         if self.wall_detector is None:
@@ -263,11 +309,16 @@ class EdgeAgent:
             self._publish_state()
             return
         epoch, seq = outstanding
+        if not self._drives_ready():
+            return
         try:
             frame = self.camera.read_latest(self.config.camera.max_frame_age_s)
         except CameraStaleError as exc:
-            log.error("camera stale: %s", exc)
-            self._act(CameraStale(), StepSource.STEP)
+            # A frame goes stale when the camera fails, and when this whole process was frozen: then
+            # the drives have quick-stopped on the lost heartbeat, and that is what must be latched.
+            if self._drives_ready():
+                log.error("camera stale: %s", exc)
+                self._act(CameraStale(), StepSource.STEP)
             return
         jpeg = encode_jpeg(frame.image, self.config.jpeg_quality)
         stage = state.stage
@@ -283,7 +334,9 @@ class EdgeAgent:
             width=frame.image.shape[1],
             height=frame.image.shape[0],
         )
-        observation.joints.CopyFrom(joints_to_pb(self._actual_joints()))
+        actual = self._actual_joints()
+        if actual is not None:  # unknown: left out, never 0
+            observation.joints.CopyFrom(joints_to_pb(actual))
         assert self._client is not None
         result = self._client.request(observation)
         self._tell(observation)  # as sent (request() sets deadline_s); not touched after this
@@ -297,6 +350,17 @@ class EdgeAgent:
             event = RequestFailed(epoch, seq, result.failure)
         self._act(event, StepSource.STEP, result=result, frame=frame, jpeg=jpeg)
 
+    def _drives_ready(self) -> bool:
+        """Whether the drives may take a set-point now; if not, the fault is latched with the drives'
+        own reason (waiting briefly for reports that are not fresh)."""
+        try:
+            self.motors.check_ready()
+        except MotorError as exc:
+            log.error("drives not ready: %s", exc)
+            self._act(DriveFault(str(exc)), StepSource.DRIVE)
+            return False
+        return True
+
     # ---------------------------------------------------------------- telemetry
     def _notify(self, record: StepRecord) -> None:
         for subscriber in self.subscribers:
@@ -305,11 +369,12 @@ class EdgeAgent:
             except Exception:
                 log.exception("subscriber %s failed", type(subscriber).__name__)
 
-    def _actual_joints(self) -> Joints:
+    def _actual_joints(self) -> Joints | None:
+        """Where the drives are, or None when a report is not fresh (unknown: never 0)."""
         try:
             return self.motors.actual_joints()
         except MotorError:
-            return Joints()
+            return None
 
     def edge_state(self) -> pb.EdgeState:
         state = self.supervisor.state
@@ -320,6 +385,7 @@ class EdgeAgent:
             self.steps,
             self.model,
             bool(self._client is not None and self._client.liveness.alive),
+            self.motors.drive_status(),
         )
 
     def _publish_state(self) -> None:

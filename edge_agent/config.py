@@ -38,20 +38,44 @@ class CanConfig:
     bitrate: int = 1_000_000
     # Node id under which the master's heartbeat is produced (0x700 + id).
     master_node_id: int = 127
-    # Master heartbeat period; each drive's consumer time (0x1016) is three of these.
-    heartbeat_period_s: float = 0.05
+    # Heartbeat period both ways: the master's own and the drives' (0x1017). Each side gives the other
+    # three periods (0x1016 on the drives, the master's watch of theirs) before it stops the cart, so a
+    # dead or frozen edge stops the drives within 3 × this. Chosen from measured false trips on a loaded
+    # machine (bench/heartbeat_soak.py; the margin is in docs/deploy.md): 50 ms tripped there.
+    heartbeat_period_s: float = 0.1
     # SYNC period; drives send actual positions (TPDO1) on every SYNC.
     sync_period_s: float = 0.01
     # How long to wait for each drive when connecting before naming it as silent.
     connect_timeout_s: float = 2.0
     # Time a drive has to answer each SDO while the master configures it.
     sdo_timeout_s: float = 0.3
+    # Quick stop option code written to every drive (0x605A) and read back: 2 ramps down and switches the
+    # power stage off, where no set-point can re-enable it; 5–8 hold position in QUICK STOP ACTIVE, where
+    # "enable operation" would (the master then sends such a drive nothing until an operator's enable).
+    quick_stop_option: int = 2
+    # SCHED_FIFO priority of the master's heartbeat and receive threads (0: normal scheduling); needs
+    # CAP_SYS_NICE or an rtprio limit, a refusal is logged (deploy/cart/compose.yaml grants it).
+    realtime_priority: int = 20
     drives: tuple[DriveSpec, ...] = DEFAULT_DRIVES
     # socketcand server for interface = "socketcand": a CAN bus served over TCP (the simulator's
     # sim.can_gateway on loopback, or socketcand on a remote CAN host).
     socketcand_host: str = "127.0.0.1"
     # TCP port of that server (29536 is socketcand's default).
     socketcand_port: int = 29536
+
+    def validate(self) -> None:
+        require_positive(self, "heartbeat_period_s", "sync_period_s", "connect_timeout_s", "sdo_timeout_s")
+        heartbeat_ms = round(self.heartbeat_period_s * 1000)
+        if heartbeat_ms < 1 or 3 * heartbeat_ms > 0xFFFF:  # the consumer time (0x1016) is 16 bits of ms
+            raise ConfigError(
+                f"can.heartbeat_period_s = {self.heartbeat_period_s} does not fit CiA 301 (1 ms .. 21 s)"
+            )
+        if not 0 <= self.quick_stop_option <= 8:
+            raise ConfigError(f"can.quick_stop_option must be a CiA 402 option code 0..8, not {self.quick_stop_option}")
+        if not 0 <= self.realtime_priority <= 99:
+            raise ConfigError(f"can.realtime_priority must be 0 (off) .. 99, not {self.realtime_priority}")
+        if not 1 <= self.master_node_id <= 127 or self.master_node_id in {d.node_id for d in self.drives}:
+            raise ConfigError(f"can.master_node_id must be a free node id 1..127, not {self.master_node_id}")
 
 
 @dataclass
@@ -157,6 +181,10 @@ class EdgeConfig:
     # Model versions ("name/version") whose decisions this cart executes; any other version's decision
     # is invalid (the supervisor falls back). Empty: any version the pool serves.
     accept_models: list[str] = field(default_factory=list)
+    # SCHED_FIFO priority of every thread of the edge process (0: normal scheduling), below
+    # can.realtime_priority: a thread that holds Python's interpreter lock while the OS runs another
+    # process instead would delay the CAN heartbeat whatever its own priority (services/realtime.py).
+    process_realtime_priority: int = 1
     # Prometheus /metrics port; 0 turns the exporter off.
     metrics_port: int = 9101
     metrics_host: str = "127.0.0.1"
@@ -170,8 +198,14 @@ class EdgeConfig:
 
     def validate(self) -> None:
         self.zenoh.validate()
+        self.can.validate()
         self.recorder.validate()
         require_positive(self, "step_hz", "decision_deadline_s")
+        if not 0 <= self.process_realtime_priority < max(1, self.can.realtime_priority):
+            raise ConfigError(
+                f"process_realtime_priority ({self.process_realtime_priority}) must be 0, or below "
+                f"can.realtime_priority ({self.can.realtime_priority}): the CAN threads must come first"
+            )
         if self.decision_deadline_s >= 1.0 / self.step_hz:
             raise ConfigError(
                 f"decision_deadline_s ({self.decision_deadline_s}) must be shorter than a step "

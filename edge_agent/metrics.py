@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from services.domain import FallbackReason, Mode
@@ -53,3 +55,16 @@ class EdgeMetrics:
             "bilivla_edge_can_errors_total", "Errors from the CANopen master (EMCY, send failures).", registry=registry
         )
         self.steps = Counter("bilivla_edge_steps_total", "Model decision steps taken.", registry=registry)
+        self.drive_faults = Counter(
+            "bilivla_edge_drive_faults_total",
+            "Faults the CANopen master latched, by node id ('master' for its own heartbeat) and kind "
+            "(emcy, state, heartbeat, no_status, nmt, master).",
+            ["node", "kind"],
+            registry=registry,
+        )
+
+    def expect_drive_faults(self, nodes: Iterable[str], kinds: Iterable[str]) -> None:
+        """Start every (node, kind) of ``drive_faults`` at 0, so that the first fault is an increase."""
+        for node in nodes:
+            for kind in kinds:
+                self.drive_faults.labels(node=node, kind=kind)

@@ -15,6 +15,7 @@ Foxglove and the ``mcap`` readers decode them without our code::
     <c>/control       bilivla.v1.Control          as received, including those the edge ignored
     <c>/can/setpoint  bilivla.v1.JointState       every set-point sent to the drives (MOVE)
     <c>/can/actual    bilivla.v1.JointState       the drives' reported position, with every EdgeState
+                                                  that knows it (none while a drive is not fresh)
     <c>/log           foxglove.Log                why a request failed, and the edge's warnings and errors
 
 Clock: ``log_time`` (= ``publish_time``) is the edge's ``CLOCK_MONOTONIC`` at the event the message
@@ -422,9 +423,10 @@ class FlightRecorder:
             yield OBSERVATION, observation, payload.capture_mono_ns, payload.seq
         elif isinstance(payload, pb.EdgeState):
             yield STATE, payload, payload.state_mono_ns, payload.seq
-            actual = pb.JointState()
-            actual.CopyFrom(payload.joints_actual)
-            yield CAN_ACTUAL, actual, payload.state_mono_ns, 0
+            if payload.joints_actual_known:  # unknown (a drive not fresh): no sample, never a 0
+                actual = pb.JointState()
+                actual.CopyFrom(payload.joints_actual)
+                yield CAN_ACTUAL, actual, payload.state_mono_ns, 0
         elif isinstance(payload, pb.StageCommand):
             yield STAGE, payload, handed_ns, 0
         elif isinstance(payload, pb.Control):

@@ -342,7 +342,9 @@ def transition(
             message = f"{what}: no fresh endoscope frame, nothing may move; {check}"
             return _latch(state, FallbackReason.CAMERA_STALE, message, CommandKind.HOLD)
         case DriveFault(message=detail):
-            message = f"drive fault: {detail}; check the drives, their power and the CAN bus, then reset"
+            # The motor bus's messages say what to check; others get the general advice.
+            advice = "check the drives, their power and the CAN bus, then reset"
+            message = f"drive fault: {detail}" + ("" if detail.endswith("then reset") else f"; {advice}")
             return _latch(state, FallbackReason.DRIVE_FAULT, message, CommandKind.QUICK_STOP)
         case PositionSynced(actual=actual):
             if state.mode is not Mode.IDLE:

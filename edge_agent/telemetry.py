@@ -5,11 +5,14 @@ publishes nothing: it hands its steps and wire messages to these, as openpi's ru
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
+from typing import cast
 
 import zenoh
 from google.protobuf.message import Message
 
 from edge_agent.metrics import EdgeMetrics
+from edge_agent.motors import DriveStatus
 from edge_agent.records import EdgeSubscriberHost, StepRecord
 from edge_agent.supervisor import CommandKind, SupervisorState
 from protos import pb
@@ -18,15 +21,41 @@ from services.domain import Joints
 from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
 
 
+def drive_report(status: DriveStatus) -> pb.DriveReport:
+    """One drive for EdgeState: an unknown state or position stays unknown on the wire."""
+    state = pb.DRIVE_STATE_UNKNOWN
+    if status.state is not None:
+        state = cast(pb.DrivePowerState, pb.DrivePowerState.Value(f"DRIVE_STATE_{status.state.name}"))
+    return pb.DriveReport(
+        node_id=status.node_id,
+        label=status.label,
+        state=state,
+        position_known=status.position_counts is not None,
+        position_counts=status.position_counts or 0,
+        heartbeat_age_s=-1.0 if status.heartbeat_age_s is None else status.heartbeat_age_s,
+        nmt_state=status.nmt_state or "",
+        quick_stop_option=status.quick_stop_option or 0,
+    )
+
+
 def edge_state_message(
-    cart_id: str, state: SupervisorState, actual: Joints, steps: int, model: pb.ModelRef, server_alive: bool
+    cart_id: str,
+    state: SupervisorState,
+    actual: Joints | None,
+    steps: int,
+    model: pb.ModelRef,
+    server_alive: bool,
+    drives: Sequence[DriveStatus] = (),
 ) -> pb.EdgeState:
-    return pb.EdgeState(
+    """``actual`` None: a drive's position is not fresh; ``joints_actual`` is then left out and
+    ``joints_actual_known`` is false, so that no reader shows 0."""
+    message = pb.EdgeState(
         cart_id=cart_id,
         mode=MODE_TO_PB[state.mode],
         stage=STAGE_TO_PB[state.stage] if state.stage is not None else pb.STAGE_UNSPECIFIED,
         joints=joints_to_pb(state.setpoint),
-        joints_actual=joints_to_pb(actual),
+        joints_actual_known=actual is not None,
+        drives=[drive_report(d) for d in drives],
         last_fallback=reason_to_pb(state.last_reason),
         fallback_steps=state.fallback_steps,
         fault=state.fault,
@@ -37,6 +66,9 @@ def edge_state_message(
         state_mono_ns=time.monotonic_ns(),
         steps=steps,
     )
+    if actual is not None:
+        message.joints_actual.CopyFrom(joints_to_pb(actual))
+    return message
 
 
 def executed_message(cart_id: str, record: StepRecord) -> pb.ExecutedDecision:

@@ -23,11 +23,12 @@ own frames are not echoed back (socketcand's raw CAN socket does not either). Fr
 the ``HANDSHAKE_GRACE_S`` after a client's ``< rawmode >`` are not sent to it until it sends a frame
 itself: python-can's client reads the ``< ok >`` with a single ``recv`` and compares it exactly, so a
 frame glued to it would fail the handshake (as it can with socketcand itself). A client that stops
-reading stalls the gateway once the kernel's socket buffer is full (megabytes: minutes of traffic).
+reading (a frozen edge) loses its own frames once its queue is full, and stalls nothing else.
 """
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
 import select
@@ -37,6 +38,8 @@ import time
 from types import TracebackType
 
 import can
+
+from services.realtime import make_current_thread_realtime
 
 log = logging.getLogger(__name__)
 
@@ -65,14 +68,22 @@ def parse_send(arguments: str) -> can.Message:
 
 
 class _Client:
+    """One socketcand connection. What the gateway writes to it is queued (``OUTBOX_LINES`` at most) and
+    sent by a writer thread of its own, so that a client that stops reading (a frozen edge) loses its own
+    frames, as a CAN controller that is not read overruns, and never stalls the bus or the others."""
+
+    OUTBOX_LINES = 20_000  # ~30 s of this cart's traffic
+
     def __init__(self, sock: socket.socket, address: tuple[str, int]) -> None:
         self.sock = sock
         self.address = address
-        self.write_lock = threading.Lock()
         self.opened = False
         self.raw_since: float | None = None  # time.monotonic() of "< rawmode >"
         self.has_sent = False
         self.alive = True
+        self.dropped = 0  # lines not sent because the client did not read them
+        self._outbox: collections.deque[str] = collections.deque()
+        self._ready = threading.Condition()
 
     def wants_frames(self) -> bool:
         if self.raw_since is None or not self.alive:
@@ -80,19 +91,52 @@ class _Client:
         return self.has_sent or time.monotonic() - self.raw_since >= HANDSHAKE_GRACE_S
 
     def write(self, line: str) -> None:
-        try:
-            with self.write_lock:
-                self.sock.sendall(line.encode("ascii"))
-        except OSError:
-            self.alive = False
+        with self._ready:
+            if len(self._outbox) >= self.OUTBOX_LINES:
+                if not self.dropped:
+                    log.warning("CAN gateway: %s:%d does not read its frames; dropping them", *self.address)
+                self.dropped += 1
+                return
+            self._outbox.append(line)
+            self._ready.notify()
+
+    def run_writer(self) -> None:
+        """Send what is queued, in order, several lines per segment when they pile up."""
+        while self.alive:
+            with self._ready:
+                if not self._outbox:
+                    self._ready.wait(timeout=_POLL_S)
+                lines = "".join(self._outbox)
+                self._outbox.clear()
+            if not lines:
+                continue
+            try:
+                self.sock.sendall(lines.encode("ascii"))
+            except OSError:
+                self.alive = False
+
+    def hang_up(self) -> None:
+        self.alive = False
+        with self._ready:
+            self._ready.notify_all()
 
 
 class SocketcandGateway:
     """Serve ``channel`` (a python-can ``virtual`` bus of this process, or ``bus``) to socketcand
     clients on ``host:port``; ``port = 0`` picks a free one (read ``port`` after ``start()``)."""
 
-    def __init__(self, channel: str, host: str = "127.0.0.1", port: int = 0, bus: can.BusABC | None = None) -> None:
+    def __init__(
+        self,
+        channel: str,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        bus: can.BusABC | None = None,
+        *,
+        realtime_priority: int = 30,
+    ) -> None:
         self.channel = channel
+        # SCHED_FIFO priority of the forwarding threads: they stand in for the wire (0: normal).
+        self.realtime_priority = realtime_priority
         self.host = host
         self._requested_port = port
         self._given_bus = bus
@@ -172,6 +216,7 @@ class SocketcandGateway:
 
     def _forward_bus(self) -> None:
         """Frames of the bus → every raw-mode client."""
+        make_current_thread_realtime(self.realtime_priority, "the CAN gateway's bus thread")
         bus = self._bus
         assert bus is not None
         while not self._stop.is_set():
@@ -185,6 +230,9 @@ class SocketcandGateway:
 
     def _serve(self, client: _Client) -> None:
         """One client's commands, until it hangs up (or dies: the kernel closes its socket)."""
+        make_current_thread_realtime(self.realtime_priority, "the CAN gateway's client thread")
+        writer = threading.Thread(target=client.run_writer, name="can-gateway-writer", daemon=True)
+        writer.start()
         client.write("< hi >")
         pending = ""
         try:
@@ -249,7 +297,7 @@ class SocketcandGateway:
 
     @staticmethod
     def _hang_up(client: _Client) -> None:
-        client.alive = False
+        client.hang_up()
         with contextlib.suppress(OSError):
             client.sock.shutdown(socket.SHUT_RDWR)
         client.sock.close()

@@ -37,3 +37,13 @@ def zsession(router_port: int) -> Iterator[Callable[[], zenoh.Session]]:
     finally:
         for session in reversed(sessions):
             session.close()
+
+
+@pytest.fixture
+def edge_threads() -> Iterator[None]:
+    """The test's threads (and the master's and drives' threads it starts) at the edge process's
+    priority, as in production (tests.waiting.edge_priority)."""
+    from tests.waiting import edge_priority
+
+    with edge_priority():
+        yield

@@ -23,6 +23,7 @@ from services.config import load
 from services.operator import CartLink
 from services.zenoh_session import client_config, open_session
 from sim.drives import SimulatedCart
+from tests.waiting import edge_priority
 
 
 class Recorder:
@@ -47,7 +48,6 @@ class SimEdge:
             "step_hz": 5.0,
             "decision_deadline_s": 0.15,
             # See apps.demo.SIM_CAN_ARGS: drives and master share this loaded process.
-            "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
             # The phantom renders in 25-45 ms on one loaded core and shares it with the drives, the
             # router and the test runner: a 200 ms frame-age limit latched "camera stale" in CI.
@@ -55,10 +55,14 @@ class SimEdge:
         }
         settings.update(overrides)
         self.config = load(None, EdgeConfig, settings)
-        self.session = open_session(self.config.zenoh)
-        self.recorder = Recorder()
-        self.process: EdgeProcess = build_edge(self.config, self.session, SimOptions(seed), subscribers=[self.recorder])
-        self.process.agent.start()
+        # The edge's threads at the edge process's own priority (apps.edge.run_edge), not at this one's.
+        with edge_priority():
+            self.session = open_session(self.config.zenoh)
+            self.recorder = Recorder()
+            self.process: EdgeProcess = build_edge(
+                self.config, self.session, SimOptions(seed), subscribers=[self.recorder]
+            )
+            self.process.agent.start()
         self.operator_session = open_session(client_config(router_port))
         self.link = CartLink(self.operator_session, self.cart_id, operator_id="test")
         assert self.link.wait_alive(10), "the edge did not declare its liveliness token"

@@ -1,18 +1,14 @@
 """The socketcand gateway (sim.can_gateway): python-can's socketcand client on one side, a virtual bus
-on the other, and the safety test that needs two processes: SIGKILL the edge's CANopen master and
-the simulated drives stop on their own within three heartbeat periods."""
+on the other. The safety tests that need the edge in a process of its own (kill -9, SIGSTOP, SIGCONT)
+run through it in tests/test_drive_safety.py."""
 
 from __future__ import annotations
 
 import gc
-import os
-import signal
-import subprocess
-import sys
 import time
 import uuid
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -24,7 +20,7 @@ from edge_agent.motors import CanopenMotorBus, MotorError
 from services.cart import joints_to_counts
 from services.domain import Joints
 from sim.can_gateway import SocketcandGateway, frame_line, parse_send
-from sim.drives import PowerState, SimulatedCart
+from sim.drives import SimulatedCart
 from tests.waiting import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,71 +146,3 @@ def test_the_master_drives_the_cart_through_the_gateway(gateway: SocketcandGatew
             wait_for(lambda: motors.actual_joints() == cart.joints(), 0.5, "the positions to come back")
         finally:
             motors.close()
-
-
-# The edge in a process of its own: connect through the gateway, enable, start a long move, report.
-_EDGE_PROCESS = """
-import sys, time
-from edge_agent.motors import CanopenMotorBus
-from edge_agent.config import CanConfig
-from services.domain import Joints
-
-config = CanConfig(interface="socketcand", channel=sys.argv[1], socketcand_port=int(sys.argv[2]),
-                   heartbeat_period_s=float(sys.argv[3]), connect_timeout_s=2.0)
-motors = CanopenMotorBus(config)
-start = time.perf_counter()
-motors.connect()
-motors.enable()
-enabled = time.perf_counter() - start
-motors.send_setpoint(Joints(theta_x=1.0, theta_y=1.0, theta_z=30.0))
-print(f"moving {enabled:.4f}", flush=True)
-time.sleep(60)
-"""
-
-
-@pytest.mark.timeout(30)
-def test_sigkill_of_the_edge_process_quick_stops_every_drive(
-    gateway: SocketcandGateway, channel: str, record_testsuite_property: Callable[[str, object], None]
-) -> None:
-    with SimulatedCart(CanConfig(channel=channel)) as cart:
-        edge = subprocess.Popen(
-            [sys.executable, "-c", _EDGE_PROCESS, channel, str(gateway.port), str(HEARTBEAT_S)],
-            cwd=REPO,
-            env={**os.environ, "PYTHONPATH": str(REPO)},
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        try:
-            assert edge.stdout is not None
-            line = edge.stdout.readline()
-            assert line.startswith("moving"), (
-                f"edge process failed: {line!r} {edge.stderr.read() if edge.stderr else ''}"
-            )
-            record_testsuite_property("gateway_edge_connect_enable_s", float(line.split()[1]))
-            start_position = cart.drives[3].position_counts
-            wait_for(lambda: cart.drives[3].position_counts > start_position, 1.0, "the rollers to move")
-            assert all(d.state is PowerState.OPERATION_ENABLED for d in cart.drives.values())
-            assert not any(cart.quick_stopped.values())
-
-            killed = time.monotonic()
-            os.kill(edge.pid, signal.SIGKILL)
-            wait_for(lambda: all(cart.quick_stopped.values()), 2.0, "every drive to quick-stop")
-        finally:
-            edge.kill()
-            edge.wait(timeout=5)
-            if edge.stdout:
-                edge.stdout.close()
-            if edge.stderr:
-                edge.stderr.close()
-
-        stopped_after = max(t for t in cart.quick_stop_times.values() if t is not None) - killed
-        record_testsuite_property("gateway_quick_stop_after_sigkill_s", stopped_after)
-        assert all(t is not None and t > killed for t in cart.quick_stop_times.values())
-        # Three heartbeat periods, plus a generous margin for this loaded two-core machine.
-        assert stopped_after <= 3 * HEARTBEAT_S + 0.25
-        frozen = {i: d.position_counts for i, d in cart.drives.items()}
-        time.sleep(0.05)
-        assert {i: d.position_counts for i, d in cart.drives.items()} == frozen
-        assert frozen[3] < joints_to_counts(Joints(theta_z=30.0))[3]
-        assert all(d.state is PowerState.QUICK_STOP_ACTIVE for d in cart.drives.values())

@@ -167,6 +167,7 @@ def _registries() -> list[CollectorRegistry]:
     edge.fallbacks.labels(reason=FallbackReason.DEADLINE_MISS.value).inc()
     edge.actions.labels(action=Action.FORWARD.value).inc()
     edge.discarded_replies.labels(reason=FallbackReason.MALFORMED.value).inc()
+    edge.drive_faults.labels(node="3", kind="state").inc()
     edge.steps.inc()
     server = ServerMetrics(CollectorRegistry())
     server.e2e_latency.observe(0.05)
@@ -349,6 +350,7 @@ def test_promtool_accepts_the_config_and_the_rules() -> None:
         "BiliVLAServerAuthFailures",
         "BiliVLAConsoleAuthFailures",
         "BiliVLAWallContactLimit",
+        "BiliVLADriveFaultByNode",
     } <= names
     # The fault alert compares the mode gauge with the exporter's number for FAULT.
     (fault,) = [expr for name, expr in rule_expressions() if name == "BiliVLAFaultLatched"]
@@ -399,9 +401,11 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
         # Access: wrong tokens from 150 s, one per 15 s, at gpu-2's API and at cart a's console.
         _series("bilivla_server_auth_failures_total", "0x10 0+1x30", route="inference", reason="wrong", **gpu2),
         _series("bilivla_console_auth_failures_total", "0x10 0+1x30", reason="wrong_token", **console_a),
-        # Cart a latches the wall-contact limit at 2m15s; cart b never does.
+        # Cart a latches the wall-contact limit at 2m15s; cart b's drive 3 falls silent at the same time.
         _series("bilivla_edge_fallback_total", "0x8 1x31", reason=FallbackReason.WALL_CONTACT_LIMIT.value, **a),
         _series("bilivla_edge_fallback_total", "0x40", reason=FallbackReason.WALL_CONTACT_LIMIT.value, **b),
+        _series("bilivla_edge_drive_faults_total", "0x8 1x31", node="3", kind="heartbeat", **b),
+        _series("bilivla_edge_drive_faults_total", "0x40", node="3", kind="heartbeat", **a),
     ]
     server_series = [
         # gpu-1 stops answering at 30 s; gpu-2 answers, with 5 % format failures.
@@ -442,6 +446,12 @@ def test_alerts_fire_when_they_should(tmp_path: Path) -> None:
                     },
                     # Five minutes on, the window no longer holds the increase (the cart's mode still shows it).
                     {"eval_time": "9m", "alertname": "BiliVLAWallContactLimit", "exp_alerts": []},
+                    {"eval_time": "2m", "alertname": "BiliVLADriveFaultByNode", "exp_alerts": []},
+                    {
+                        "eval_time": "3m",
+                        "alertname": "BiliVLADriveFaultByNode",
+                        "exp_alerts": [_alert("critical", node="3", kind="heartbeat", **b)],
+                    },
                     {
                         "eval_time": "8m",
                         "alertname": "BiliVLAFormatFailures",

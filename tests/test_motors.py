@@ -19,6 +19,7 @@ from edge_agent.config import CanConfig
 from edge_agent.motors import (
     CanopenMotorBus,
     DriveFaultError,
+    DriveFaultKind,
     DriveNotRespondingError,
     MotorBusClosedError,
     MotorError,
@@ -27,9 +28,11 @@ from services.cart import joints_to_counts
 from services.config import ConfigError
 from services.domain import Joints
 from sim.drives import EMCY_OVERCURRENT, PowerState, SimulatedCart
-from tests.waiting import wait_for
+from tests.waiting import HOST_STALL_S, wait_for
 
-HEARTBEAT_S = 0.05
+# Every thread at the edge process's priority, as apps.edge.run_edge runs them.
+pytestmark = pytest.mark.usefixtures("edge_threads")
+HEARTBEAT_S = CanConfig.heartbeat_period_s  # the default, 100 ms
 
 
 @pytest.fixture
@@ -81,11 +84,13 @@ def test_connect_and_enable_four_drives_well_under_a_second(
         for drive in cart.drives.values():
             assert drive.state is PowerState.OPERATION_ENABLED
             assert drive.nmt_state == "OPERATIONAL"
-            # The safety pair: watch node 127 for 3 × 50 ms, then quick stop and stay there.
-            assert drive.read(0x1016, 1) == (127 << 16) | 150
+            # The safety pair: watch node 127 for 3 × 100 ms, then quick stop and switch off (0x605A = 2).
+            assert drive.read(0x1016, 1) == (127 << 16) | 300
             assert drive.read(0x6007) == 3
-            assert drive.read(0x605A) == 6
+            assert drive.read(0x605A) == 2
             assert drive.read(0x6061) == 1
+            assert drive.read(0x1017) == 100  # their heartbeat, which the master watches
+        assert [s.quick_stop_option for s in motors.drive_status()] == [2, 2, 2, 2]
     finally:
         motors.close()
 
@@ -158,19 +163,32 @@ def test_every_silent_node_is_named(can_config: CanConfig) -> None:
 
 
 @pytest.mark.timeout(10)
-def test_a_drive_that_falls_silent_stops_the_setpoints(motors: CanopenMotorBus, cart: SimulatedCart) -> None:
+def test_a_drive_that_falls_silent_latches_a_fault_with_no_setpoint_due(
+    motors: CanopenMotorBus, cart: SimulatedCart
+) -> None:
+    heard: list[DriveFaultError] = []
+    motors.add_fault_listener(heard.append)
+    silenced = time.monotonic()
     cart.drives[2].silence()
 
-    def refused() -> bool:
-        try:
-            motors.send_setpoint(Joints(0.1, 0.1, 0.1))
-        except DriveNotRespondingError as exc:
-            return exc.labels == ("node 2 (bend y)",)
-        return False
-
-    wait_for(refused, 0.5, "send_setpoint to refuse a drive that stopped reporting")
+    took = wait_for(lambda: bool(heard), 1.0, "the master to notice the silent drive")
+    # Its consumer time is three heartbeat periods; the watch wakes at the deadline (plus this machine's
+    # host stalls of up to ~0.1 s, docs/deploy.md).
+    assert took <= 3 * HEARTBEAT_S + HOST_STALL_S, f"{took * 1000:.0f} ms after the drive fell silent"
+    assert time.monotonic() - silenced >= 2 * HEARTBEAT_S  # not before a heartbeat could be missed
+    (fault,) = heard
+    assert (fault.node_id, fault.kind) == (2, DriveFaultKind.HEARTBEAT)
+    assert str(fault).startswith("node 2 (bend y) is silent (no heartbeat for ")
+    assert cart.setpoint_log == []  # nothing was due, and nothing was sent
+    with pytest.raises(DriveFaultError, match=r"node 2 \(bend y\) is silent"):
+        motors.send_setpoint(Joints(0.1, 0.1, 0.1))
+    # Its position is unknown, never the last one it sent (nor 0).
     with pytest.raises(DriveNotRespondingError, match=r"node 2 \(bend y\)"):
         motors.actual_joints()
+    status = {s.node_id: s for s in motors.drive_status()}
+    assert status[2].position_counts is None and status[2].state is None
+    assert status[1].position_counts == 0 and status[1].state is PowerState.OPERATION_ENABLED
+    assert cart.setpoint_log == []
 
 
 @pytest.mark.timeout(10)
@@ -182,7 +200,7 @@ def test_emcy_from_a_drive_reaches_the_master_as_a_drive_fault(motors: CanopenMo
     wait_for(lambda: bool(heard), 0.5, "the EMCY to reach the fault listener")
     fault = heard[0]
     assert motors.faults == (fault,)
-    assert (fault.node_id, fault.code) == (2, 0x2310)
+    assert (fault.node_id, fault.code, fault.kind) == (2, 0x2310, DriveFaultKind.EMCY)
     assert str(fault).startswith("node 2 (bend y) reported fault 0x2310 (Current")
     assert "check the motor cable" in str(fault)
     with pytest.raises(DriveFaultError, match=r"node 2 \(bend y\)"):
@@ -210,8 +228,9 @@ def test_crashed_master_quick_stops_every_drive_within_three_heartbeats(
     stopped_after = max(t for t in cart.quick_stop_times.values() if t is not None) - crashed
     record_testsuite_property("motors_quick_stop_after_crash_s", stopped_after)
     assert all(t is not None and t > crashed for t in cart.quick_stop_times.values())
-    assert stopped_after <= 3 * HEARTBEAT_S + 0.1
-    assert all(d.state is PowerState.QUICK_STOP_ACTIVE for d in cart.drives.values())
+    assert stopped_after <= 3 * HEARTBEAT_S + HOST_STALL_S
+    # 0x605A = 2: the quick-stop ramp, then the power stage off.
+    wait_for(lambda: set(cart.states().values()) == {PowerState.SWITCH_ON_DISABLED}, 0.5, "the drives to switch off")
     # Motion halted short of the target, and stays halted.
     frozen = {i: d.position_counts for i, d in cart.drives.items()}
     time.sleep(0.05)
@@ -321,7 +340,7 @@ def test_quick_stop_then_enable_resumes(motors: CanopenMotorBus, cart: Simulated
     motors.send_setpoint(Joints(theta_z=30.0))
     wait_for(moving(cart, 4), 0.5, "the rollers to move")
     motors.quick_stop()
-    wait_for(lambda: all(d.state is PowerState.QUICK_STOP_ACTIVE for d in cart.drives.values()), 0.2, "quick stop")
+    wait_for(lambda: all(cart.quick_stopped.values()), 0.2, "quick stop")
     with pytest.raises(MotorError, match="not enabled"):
         motors.send_setpoint(Joints(theta_z=0.5))
 

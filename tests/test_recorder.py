@@ -188,6 +188,7 @@ class _Run:
             steps=seq + 1,
             state_mono_ns=time.monotonic_ns(),
             fault="",
+            joints_actual_known=True,
         )
         state.joints.CopyFrom(joints_to_pb(target))
         state.joints_actual.CopyFrom(joints_to_pb(target))

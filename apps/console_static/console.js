@@ -394,14 +394,19 @@ function renderJoints(limits, state) {
     const pos = (v) => `${Math.min(100, Math.max(0, ((v - lo) / (hi - lo)) * 100))}%`;
     row.querySelector(".zero").style.left = pos(0);
     if (!state) { row.querySelector(".val").textContent = "—"; continue; }
-    const set = state.setpoint[key], act = state.actual[key];
+    // state.actual is null when a drive's position report is not fresh: unknown, never drawn as 0.
+    const set = state.setpoint[key], act = state.actual ? state.actual[key] : null;
+    const known = act === null ? [set] : [set, act];
     row.querySelector(".set").style.left = pos(set);
-    row.querySelector(".act").style.left = pos(act);
-    row.querySelector(".val").textContent = `set ${set.toFixed(2)} · actual ${act.toFixed(2)} rad  [${lo.toFixed(1)}, ${hi.toFixed(1)}]`;
+    row.querySelector(".act").style.display = act === null ? "none" : "";
+    if (act !== null) row.querySelector(".act").style.left = pos(act);
+    const actual = act === null ? "actual UNKNOWN" : `actual ${act.toFixed(2)} rad`;
+    row.querySelector(".val").textContent = `set ${set.toFixed(2)} · ${actual}  [${lo.toFixed(1)}, ${hi.toFixed(1)}]`;
+    row.classList.toggle("unknown", act === null);
     const margin = limits.max_step_rad; // one more command could reach the limit
-    const worst = Math.max(lo - Math.min(set, act), Math.max(set, act) - hi);
+    const worst = Math.max(lo - Math.min(...known), Math.max(...known) - hi);
     row.classList.toggle("over", worst > 0);
-    row.classList.toggle("near", worst <= 0 && (Math.min(set, act) - lo < margin || hi - Math.max(set, act) < margin));
+    row.classList.toggle("near", worst <= 0 && (Math.min(...known) - lo < margin || hi - Math.max(...known) < margin));
   }
   $("limits-source").textContent =
     `blue: set-point, white: actual, yellow: within one step (${limits.max_step_rad} rad) of a limit · limits: ${limits.source || "?"}`;

@@ -46,6 +46,14 @@ services:
     restart: unless-stopped
     # SIGTERM closes the agent cleanly (drives disabled, recording finished) well within this.
     stop_grace_period: 15s
+    # Real-time scheduling for the agent (uid 10001): SCHED_FIFO 20 for its CAN heartbeat and receive
+    # threads, 1 for every other thread (docs/deploy.md, "The drives' heartbeat"). An rtprio limit lets a
+    # non-root user do it without CAP_SYS_NICE (which a non-root process does not hold even when added).
+    # Refused, the agent logs it and runs at normal priority.
+    ulimits:
+      rtprio:
+        soft: 20
+        hard: 20
     network_mode: host
     depends_on:
       zenoh-router:

@@ -124,6 +124,18 @@ groups:
             The cart holds until an operator resets it. Check the endoscope's position, the stage, and the
             model version the cart runs (a weak or wrong adapter?).
 
+      - alert: BiliVLADriveFaultByNode
+        expr: sum by (job, instance, cart, node, kind) (increase(bilivla_edge_drive_faults_total[5m])) > 0
+        labels:
+          severity: critical
+        annotations:
+          summary: "Cart {{ $labels.cart }}: drive {{ $labels.node }} latched a {{ $labels.kind }} fault"
+          description: >-
+            The CANopen master latched a drive fault (kind {{ $labels.kind }}: emcy, state, heartbeat,
+            no_status, nmt, or master for the edge's own heartbeat) and the cart is quick-stopped until an
+            operator resets it. The edge log and the fault text on the console name the drive and what to
+            check; "master" means the edge itself was frozen or starved (check its CPU load).
+
       - alert: BiliVLARecorderAlarm
         expr: max by (job, instance, cart) (bilivla_edge_recorder_alarm) == 1
         for: 1m

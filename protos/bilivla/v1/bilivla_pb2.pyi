@@ -82,6 +82,18 @@ class ControlCommand(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     CONTROL_ESTOP: _ClassVar[ControlCommand]
     CONTROL_RESET: _ClassVar[ControlCommand]
 
+class DrivePowerState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    DRIVE_STATE_UNKNOWN: _ClassVar[DrivePowerState]
+    DRIVE_STATE_NOT_READY_TO_SWITCH_ON: _ClassVar[DrivePowerState]
+    DRIVE_STATE_SWITCH_ON_DISABLED: _ClassVar[DrivePowerState]
+    DRIVE_STATE_READY_TO_SWITCH_ON: _ClassVar[DrivePowerState]
+    DRIVE_STATE_SWITCHED_ON: _ClassVar[DrivePowerState]
+    DRIVE_STATE_OPERATION_ENABLED: _ClassVar[DrivePowerState]
+    DRIVE_STATE_QUICK_STOP_ACTIVE: _ClassVar[DrivePowerState]
+    DRIVE_STATE_FAULT_REACTION_ACTIVE: _ClassVar[DrivePowerState]
+    DRIVE_STATE_FAULT: _ClassVar[DrivePowerState]
+
 class ModelOp(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     MODEL_OP_UNSPECIFIED: _ClassVar[ModelOp]
@@ -154,6 +166,15 @@ CONTROL_PAUSE: ControlCommand
 CONTROL_RESUME: ControlCommand
 CONTROL_ESTOP: ControlCommand
 CONTROL_RESET: ControlCommand
+DRIVE_STATE_UNKNOWN: DrivePowerState
+DRIVE_STATE_NOT_READY_TO_SWITCH_ON: DrivePowerState
+DRIVE_STATE_SWITCH_ON_DISABLED: DrivePowerState
+DRIVE_STATE_READY_TO_SWITCH_ON: DrivePowerState
+DRIVE_STATE_SWITCHED_ON: DrivePowerState
+DRIVE_STATE_OPERATION_ENABLED: DrivePowerState
+DRIVE_STATE_QUICK_STOP_ACTIVE: DrivePowerState
+DRIVE_STATE_FAULT_REACTION_ACTIVE: DrivePowerState
+DRIVE_STATE_FAULT: DrivePowerState
 MODEL_OP_UNSPECIFIED: ModelOp
 MODEL_OP_LIST: ModelOp
 MODEL_OP_STATUS: ModelOp
@@ -298,8 +319,28 @@ class Control(_message.Message):
     reason: str
     def __init__(self, command: _Optional[_Union[ControlCommand, str]] = ..., operator_id: _Optional[str] = ..., reason: _Optional[str] = ...) -> None: ...
 
+class DriveReport(_message.Message):
+    __slots__ = ("node_id", "label", "state", "position_known", "position_counts", "heartbeat_age_s", "nmt_state", "quick_stop_option")
+    NODE_ID_FIELD_NUMBER: _ClassVar[int]
+    LABEL_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    POSITION_KNOWN_FIELD_NUMBER: _ClassVar[int]
+    POSITION_COUNTS_FIELD_NUMBER: _ClassVar[int]
+    HEARTBEAT_AGE_S_FIELD_NUMBER: _ClassVar[int]
+    NMT_STATE_FIELD_NUMBER: _ClassVar[int]
+    QUICK_STOP_OPTION_FIELD_NUMBER: _ClassVar[int]
+    node_id: int
+    label: str
+    state: DrivePowerState
+    position_known: bool
+    position_counts: int
+    heartbeat_age_s: float
+    nmt_state: str
+    quick_stop_option: int
+    def __init__(self, node_id: _Optional[int] = ..., label: _Optional[str] = ..., state: _Optional[_Union[DrivePowerState, str]] = ..., position_known: _Optional[bool] = ..., position_counts: _Optional[int] = ..., heartbeat_age_s: _Optional[float] = ..., nmt_state: _Optional[str] = ..., quick_stop_option: _Optional[int] = ...) -> None: ...
+
 class EdgeState(_message.Message):
-    __slots__ = ("cart_id", "mode", "stage", "joints", "joints_actual", "last_fallback", "fallback_steps", "fault", "server_alive", "model", "epoch", "seq", "state_mono_ns", "steps")
+    __slots__ = ("cart_id", "mode", "stage", "joints", "joints_actual", "last_fallback", "fallback_steps", "fault", "server_alive", "model", "epoch", "seq", "state_mono_ns", "steps", "joints_actual_known", "drives")
     CART_ID_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     STAGE_FIELD_NUMBER: _ClassVar[int]
@@ -314,6 +355,8 @@ class EdgeState(_message.Message):
     SEQ_FIELD_NUMBER: _ClassVar[int]
     STATE_MONO_NS_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
+    JOINTS_ACTUAL_KNOWN_FIELD_NUMBER: _ClassVar[int]
+    DRIVES_FIELD_NUMBER: _ClassVar[int]
     cart_id: str
     mode: Mode
     stage: Stage
@@ -328,7 +371,9 @@ class EdgeState(_message.Message):
     seq: int
     state_mono_ns: int
     steps: int
-    def __init__(self, cart_id: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., stage: _Optional[_Union[Stage, str]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., joints_actual: _Optional[_Union[JointState, _Mapping]] = ..., last_fallback: _Optional[_Union[FallbackReason, str]] = ..., fallback_steps: _Optional[int] = ..., fault: _Optional[str] = ..., server_alive: _Optional[bool] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., state_mono_ns: _Optional[int] = ..., steps: _Optional[int] = ...) -> None: ...
+    joints_actual_known: bool
+    drives: _containers.RepeatedCompositeFieldContainer[DriveReport]
+    def __init__(self, cart_id: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., stage: _Optional[_Union[Stage, str]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., joints_actual: _Optional[_Union[JointState, _Mapping]] = ..., last_fallback: _Optional[_Union[FallbackReason, str]] = ..., fallback_steps: _Optional[int] = ..., fault: _Optional[str] = ..., server_alive: _Optional[bool] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., state_mono_ns: _Optional[int] = ..., steps: _Optional[int] = ..., joints_actual_known: _Optional[bool] = ..., drives: _Optional[_Iterable[_Union[DriveReport, _Mapping]]] = ...) -> None: ...
 
 class ExecutedDecision(_message.Message):
     __slots__ = ("cart_id", "epoch", "seq", "decision", "requested_action", "executed_action", "reason", "requested", "sent", "clamped", "mode", "decision_latency_s", "stage", "sent_mono_ns")

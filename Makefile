@@ -54,6 +54,7 @@ bench: setup
 	$(PY) -m bench.train_learning --out artifacts/bench/train_learning.json
 	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
 	$(PY) bench/recorder_fsync.py --out artifacts/bench/recorder_fsync.json
+	$(PY) bench/drive_safety.py --out artifacts/bench/drive_safety.json
 
 ## False trips of the drives' heartbeat watch with no fault injected (docs/deploy.md); MINUTES=30 by default.
 MINUTES ?= 30

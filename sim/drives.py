@@ -338,6 +338,11 @@ class SimulatedDrive:
         return round(self._position)
 
     @property
+    def master_heartbeat_seen_at(self) -> float | None:
+        """time.monotonic() when the drive last read the master's heartbeat (its watchdog counts from it)."""
+        return self._master_seen_at
+
+    @property
     def statusword(self) -> int:
         with self._lock:
             return self._statusword()

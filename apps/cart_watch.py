@@ -28,8 +28,9 @@ from google.protobuf.message import DecodeError
 from edge_agent.config import KinematicsConfig
 from protos import pb
 from services import keys
+from services.decision_rule import RuleConfig
 from services.stats import percentile
-from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, PB_TO_TARGET, is_model_step
+from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, PB_TO_TARGET, PreviewTag, is_model_step
 
 log = logging.getLogger(__name__)
 
@@ -160,7 +161,8 @@ class CartWatch:
         self._last_at: float | None = None
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._fallbacks: Counter[str] = Counter()
-        self._frame: tuple[int, bytes, float] | None = None
+        self._frame: tuple[PreviewTag, bytes, float] | None = None  # newest of any kind
+        self._step_frame: tuple[PreviewTag, bytes, float] | None = None  # newest a step was decided on
         self._started = clock()
         self._decl: list[Any] = [
             session.declare_subscriber(keys.state(cart_id), self._on_state),
@@ -210,12 +212,15 @@ class CartWatch:
         self._changed("executed")
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
-        try:
-            seq = int(sample.attachment.to_string()) if sample.attachment is not None else -1
-        except ValueError:
-            seq = -1
+        tag = PreviewTag.parse(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        if tag is None:
+            log.warning("ignored a camera frame without a frame tag")
+            return
         with self._lock:
-            self._frame = (seq, sample.payload.to_bytes(), self._clock())
+            frame = (tag, sample.payload.to_bytes(), self._clock())
+            self._frame = frame
+            if tag.seq is not None:
+                self._step_frame = frame
         self._changed("frame")
 
     def _on_token(self, sample: zenoh.Sample) -> None:
@@ -242,10 +247,15 @@ class CartWatch:
         with self._lock:
             return self._state
 
-    def latest_frame(self) -> tuple[int, bytes, float] | None:
-        """(seq, JPEG, receipt time on this process's monotonic clock) of the newest preview frame."""
+    def latest_frame(self) -> tuple[PreviewTag, bytes, float] | None:
+        """(tag, JPEG, receipt time on this process's monotonic clock) of the newest camera frame."""
         with self._lock:
             return self._frame
+
+    def latest_step_frame(self) -> tuple[PreviewTag, bytes, float] | None:
+        """The same of the newest frame a model step was decided on (its tag carries the step's seq)."""
+        with self._lock:
+            return self._step_frame
 
     def snapshot(self) -> dict[str, Any]:
         """Everything the console and the status table show, as plain JSON types."""
@@ -290,7 +300,14 @@ class CartWatch:
                 "last_command_age_s": None if self._last_at is None else round(now - self._last_at, 3),
                 "frame": None
                 if self._frame is None
-                else {"seq": self._frame[0], "age_s": round(now - self._frame[2], 3), "bytes": len(self._frame[1])},
+                else {
+                    "frame_id": self._frame[0].frame_id,
+                    "seq": self._frame[0].seq,
+                    "age_s": round(now - self._frame[2], 3),
+                    "bytes": len(self._frame[1]),
+                },
+                # The paper's focus region (Sec. III-B), drawn on the live view.
+                "focus_radius_px": RuleConfig().focus_radius_px,
             }
 
     def close(self) -> None:

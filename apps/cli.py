@@ -188,8 +188,8 @@ def edge(
         bool,
         typer.Option(
             "--sim",
-            help="Drive the simulated phantom (camera and CANopen drives) instead of the devices the cart "
-            "config names; the only way to the simulator.",
+            help="Start the simulated phantom (`bilivla sim`: camera into a frame ring, CANopen drives over "
+            "socketcand) as a child process and run on it instead of the devices the cart config names.",
         ),
     ] = False,
     sim_seed: Annotated[int, typer.Option("--sim-seed", help="--sim: the phantom's seed (anatomy, lighting).")] = 0,
@@ -223,13 +223,88 @@ def edge(
         typer.echo("error: --sim-start and --sim-start-seed need --sim", err=True)
         raise typer.Exit(2)
     direct = {"cart_id": cart_id, "step_hz": step_hz, "decision_deadline_s": deadline, "metrics_port": metrics_port}
-    if sim:
-        direct["camera.source"] = "sim"
     conf: EdgeConfig = _load(config, EdgeConfig, set_, **direct, **_zenoh_overrides(mode, connect))
     stop = _stop_event()
     try:
         run_edge(conf, stop, simulated)
     except EdgeStartError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+
+
+@app.command("sim")
+def sim_command(
+    cart_id: Annotated[str, typer.Option("--cart-id", help="The cart whose steps the ground truth is for.")] = "cart-1",
+    seed: Annotated[int, typer.Option("--seed", help="The phantom's seed (anatomy, lighting).")] = 0,
+    start: Annotated[str, typer.Option("--start", help="The task whose random start pose the drives start at.")] = (
+        "entry"
+    ),
+    start_seed: Annotated[
+        int | None, typer.Option("--start-seed", help="Seed of that start pose (default: --seed).")
+    ] = None,
+    ring: Annotated[str, typer.Option("--ring", help="Shared-memory frame ring to render into.")] = "bilivla-sim",
+    fps: Annotated[float, typer.Option("--fps", help="Camera rate, frames per second.")] = 30.0,
+    width: Annotated[int, typer.Option("--width", help="Frame width, pixels.")] = 640,
+    height: Annotated[int, typer.Option("--height", help="Frame height, pixels.")] = 480,
+    can_channel: Annotated[str, typer.Option("--can-channel", help="The drives' CAN channel name.")] = "bilivla-cart",
+    can_host: Annotated[str, typer.Option("--can-host", help="Address of the socketcand gateway.")] = "127.0.0.1",
+    can_port: Annotated[int, typer.Option("--can-port", help="Port of the socketcand gateway.")] = 29536,
+    connect: ConnectOpt = None,
+    mode: Annotated[str | None, typer.Option(help="Zenoh mode: peer or client.")] = None,
+    parent_pid: Annotated[
+        int, typer.Option("--parent-pid", help="Stop when this process is gone (set by `bilivla edge --sim`).")
+    ] = 0,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
+) -> None:
+    """Run the simulated endoscope: phantom frames into a frame ring, CiA 402 drives behind a socketcand
+    gateway, ground truth on Zenoh (`bilivla edge --sim` starts it for you)."""
+    _setup_logging(verbose)
+    from apps.sim import SimSettings, run_sim
+    from edge_agent.frame_ring import FrameRingError
+    from services.zenoh_session import ZenohConnectError
+
+    try:
+        task = Stage.parse(start)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--start") from exc
+    zconf = cfg.ZenohConfig(mode=mode or ("client" if connect else "peer"), connect=list(connect or []))
+    try:
+        zconf.validate()
+    except cfg.ConfigError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    settings = SimSettings(
+        cart_id=cart_id, seed=seed, start=task, start_seed=start_seed, ring=ring, fps=fps, width=width,
+        height=height, can_channel=can_channel, gateway_host=can_host, gateway_port=can_port, zenoh=zconf,
+        parent_pid=parent_pid,
+    )  # fmt: skip
+    try:
+        run_sim(settings, _stop_event())
+    except (FrameRingError, OSError, ZenohConnectError, RuntimeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+
+
+@app.command()
+def capture(
+    ring: Annotated[str, typer.Option("--ring", help="Shared-memory frame ring to write (camera.ring of the edge).")],
+    device: Annotated[str, typer.Option("--device", help="OpenCV capture device: index or path.")] = "0",
+    file: Annotated[Path | None, typer.Option("--file", help="A video file instead of a device (loops).")] = None,
+    fps: Annotated[float, typer.Option("--fps", help="Frames per second.")] = 30.0,
+    width: Annotated[int, typer.Option("--width", help="Frame width, pixels.")] = 640,
+    height: Annotated[int, typer.Option("--height", help="Frame height, pixels.")] = 480,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
+) -> None:
+    """Grab the endoscope's capture device into the frame ring the edge reads (camera.source = "shm")."""
+    _setup_logging(verbose)
+    from apps.capture import CaptureError, run_capture
+    from edge_agent.config import CameraConfig
+
+    source = "file" if file is not None else "opencv"
+    config = CameraConfig(source=source, device=device, path=str(file or ""), fps=fps, width=width, height=height)
+    try:
+        run_capture(config, ring, _stop_event())
+    except CaptureError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
 

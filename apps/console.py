@@ -5,8 +5,11 @@ every browser over one WebSocket (``/ws``):
 
 * text frames: ``{"type": "status", …}`` snapshots (coalesced, at most ``status_hz`` a second plus
   one per change; also the browser's heartbeat) and ``{"type": "ack", …}`` for its commands;
-* binary frames: the newest preview JPEG as ``[u32 big-endian header length][header JSON][JPEG]``,
-  header ``{"seq": N}``. Binary, not base64: a third fewer bytes and no string decode in the page.
+* binary frames: camera JPEGs as ``[u32 big-endian header length][header JSON][JPEG]``, header
+  ``{"frame": F, "seq": N}``: the edge's live preview (``seq`` null; at the edge's ``preview_fps`` in
+  every mode, idle and paused included) and the frame each model step was decided on (``seq`` the
+  step's). Each browser gets the newest of both kinds, never a backlog. Binary, not base64: a third
+  fewer bytes and no string decode in the page.
 
 Browser → service: ``{"type": "command", "id": n, "control": "estop"}`` or ``… "stage": "lumen"``;
 the service sends them with ``CartLink`` as operator "console". ``POST /api/control/{command}`` and
@@ -16,8 +19,9 @@ WebSocket reconnects). Commands need a same-origin browser (Origin header) and, 
 
 The overlays of the paper's Fig. 5 are drawn in the page on a canvas above the untouched JPEG
 (``console_static/overlay.js``, the twin of ``apps/overlay.py``): the service stays free of
-OpenCV and image work, the overlay of frame N appears when ExecutedDecision N arrives (after the
-frame), and the supervisor's override is a DOM banner that cannot be mistaken for model output.
+OpenCV and image work, the overlay of step N is drawn only on the frame step N was decided on, when
+ExecutedDecision N arrives (after the frame), the paper's focus region is drawn on the live view, and
+the supervisor's override is a DOM banner that cannot be mistaken for model output.
 
 Who you are: on loopback the console works as on one machine. Bound beyond loopback it refuses to start
 without TLS (``tls_cert`` / ``tls_key``, e.g. ``operator-console.pem`` of ``bilivla certs init``) and an
@@ -60,6 +64,7 @@ from edge_agent.config import EdgeConfig, KinematicsConfig
 from services.config import ConfigError, load
 from services.domain import ControlCommand, Stage
 from services.http_bind import HttpBindError, require_safe_bind, tls_options
+from services.wire import PreviewTag
 
 if TYPE_CHECKING:
     import zenoh
@@ -126,8 +131,8 @@ def same_origin(headers: Any) -> bool:
     return origin is None or urlparse(origin).netloc == headers.get("host")
 
 
-def frame_message(seq: int, jpeg: bytes) -> bytes:
-    header = json.dumps({"seq": seq}).encode()
+def frame_message(tag: PreviewTag, jpeg: bytes) -> bytes:
+    header = json.dumps({"frame": tag.frame_id, "seq": tag.seq}).encode()
     return struct.pack(">I", len(header)) + header + jpeg
 
 
@@ -138,7 +143,7 @@ class _Viewer:
         self.wake = asyncio.Event()
         self.status_due = True
         self.frame_due = True
-        self.sent_frame: tuple[int, float] | None = None
+        self.sent: dict[str, tuple[int, float]] = {}  # kind → (frame id, receipt time) sent last
         self.acks: deque[dict[str, Any]] = deque(maxlen=64)
 
 
@@ -375,9 +380,11 @@ class Console:
                 await websocket.send_text(json.dumps(self.snapshot()))
             if viewer.frame_due:
                 viewer.frame_due = False
-                frame = self.watch.latest_frame()
-                if frame is not None and (frame[0], frame[2]) != viewer.sent_frame:
-                    viewer.sent_frame = (frame[0], frame[2])
+                # The step's frame first (its overlay needs it), then the live view's newest.
+                for kind, frame in (("step", self.watch.latest_step_frame()), ("live", self.watch.latest_frame())):
+                    if frame is None or any(sent == (frame[0].frame_id, frame[2]) for sent in viewer.sent.values()):
+                        continue
+                    viewer.sent[kind] = (frame[0].frame_id, frame[2])
                     await websocket.send_bytes(frame_message(frame[0], frame[1]))
 
     def close(self) -> None:

@@ -27,7 +27,16 @@ from services.domain import ControlCommand, Stage
 from services.operator import CartLink
 from services.processes import ProcessGroup, free_port, wait_port
 from services.stats import percentile
-from services.wire import PB_TO_ACTION, PB_TO_MODE, PB_TO_REASON, PB_TO_STAGE, STAGE_TO_PB, box_from_pb, is_model_step
+from services.wire import (
+    PB_TO_ACTION,
+    PB_TO_MODE,
+    PB_TO_REASON,
+    PB_TO_STAGE,
+    STAGE_TO_PB,
+    PreviewTag,
+    box_from_pb,
+    is_model_step,
+)
 from services.zenoh_session import open_session
 from sim.success import stage_succeeded
 
@@ -85,10 +94,11 @@ class _Watcher:
             self.lock.notify_all()
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
-        if sample.attachment is None:
-            return
+        tag = PreviewTag.parse(sample.attachment.to_bytes() if sample.attachment is not None else None)
+        if tag is None or tag.seq is None:
+            return  # a live preview frame: no step was decided on it
         with self.lock:
-            self.frames[int(sample.attachment.to_string())] = sample.payload.to_bytes()
+            self.frames[tag.seq] = sample.payload.to_bytes()
 
     def close(self) -> None:
         for sub in self._subs:

@@ -1,14 +1,19 @@
-"""Composition of the edge process: real or simulated cart, wired to the same edge agent.
+"""Composition of the edge process: the one assembly every run uses, on a real cart or the simulator.
 
-The edge agent cannot tell a simulated cart from a real one: with ``SimOptions`` the simulated CiA 402
-drives sit on python-can's ``virtual`` bus exactly where real drives would sit on ``socketcan``, and
-the phantom is rendered from the positions those drives report. The phantom's ground truth goes out
-on the simulator's own key for the demo and the evaluation, never into the edge agent.
+The edge agent cannot tell a simulated cart from a real one, because nothing of the simulator is in
+its process: ``bilivla edge --sim`` starts ``bilivla sim`` (``apps.sim``) as a child process
+(``Simulator``) and then runs exactly what a cart runs, with the camera on the simulator's shared-memory
+frame ring (``camera.source = "shm"``, as behind ``bilivla capture`` on a cart) and the drives over
+socketcand (``can.interface = "socketcand"``, the simulator's gateway on loopback). The phantom's
+ground truth is the simulator's to publish. At start the edge logs which of our packages it has
+loaded (``loaded_packages``): ``sim`` is never among them.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import threading
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
@@ -21,21 +26,22 @@ from edge_agent.camera import CameraError, CameraSource, open_camera
 from edge_agent.config import EdgeConfig
 from edge_agent.metrics import MODE_VALUES, EdgeMetrics
 from edge_agent.motors import CanopenMotorBus, DriveFaultError, DriveFaultKind, MotorError
-from edge_agent.records import EdgeSubscriber, StepRecord
+from edge_agent.records import EdgeSubscriber
 from edge_agent.supervisor import Supervisor
 from edge_agent.telemetry import MetricsSubscriber, ZenohTelemetry
-from protos import pb
-from services import keys
 from services.domain import Stage
 from services.metrics import serve_metrics
+from services.processes import ProcessGroup, free_port, wait_port
 from services.realtime import freeze_startup_objects, make_current_thread_realtime
-from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
 from services.zenoh_session import ZenohConnectError, open_session
 
 if TYPE_CHECKING:
     from edge_agent.recorder import FlightRecorder
 
 log = logging.getLogger(__name__)
+
+# Our top-level packages, for the start-up line that says which of them this process has loaded.
+OUR_PACKAGES = ("apps", "edge_agent", "evaluation", "model_server", "protos", "services", "sim", "training")
 
 
 class EdgeStartError(RuntimeError):
@@ -47,8 +53,6 @@ class EdgeProcess:
     agent: EdgeAgent
     registry: CollectorRegistry
     closers: list[Any] = field(default_factory=list)
-    sim_cart: Any = None
-    sim_camera: Any = None
 
     def close(self) -> None:
         self.agent.close()
@@ -57,34 +61,6 @@ class EdgeProcess:
                 closer()
             except Exception:
                 log.exception("while closing")
-
-
-class SimTruthPublisher:
-    """Publishes the phantom's ground truth after every model step (simulator only)."""
-
-    def __init__(self, session: zenoh.Session, cart_id: str, camera: Any) -> None:
-        self.cart_id = cart_id
-        self.camera = camera
-        self._pub = session.declare_publisher(keys.sim_truth(cart_id))
-
-    def on_step(self, record: StepRecord) -> None:
-        truth = self.camera.truth
-        if truth is None:
-            return
-        message = pb.SimTruth(
-            cart_id=self.cart_id,
-            seq=record.seq,
-            wall_contact=truth.wall_contact,
-            entry_reached=truth.entry_reached,
-            calculus_discovered=truth.calculus_discovered,
-            calculus_centred=truth.calculus_centred,
-            depth_mm=float(getattr(truth, "depth_mm", 0.0)),
-        )
-        for target, box in truth.boxes.items():
-            if box is not None:
-                message.boxes.add(target=TARGET_TO_PB[target], bbox=box_to_pb(box))
-        message.joints.CopyFrom(joints_to_pb(self.camera.pose()))
-        self._pub.put(message.SerializeToString())
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,6 +74,56 @@ class SimOptions:
     # Seed of that start pose; None: ``seed``.
     start_seed: int | None = None
 
+    def argv(self) -> list[str]:
+        """These options as ``bilivla sim`` arguments (a new phantom setting adds its option here)."""
+        args = ["--seed", str(self.seed), "--start", self.start.value]
+        return args if self.start_seed is None else [*args, "--start-seed", str(self.start_seed)]
+
+
+def loaded_packages() -> list[str]:
+    """Which of our top-level packages this process has imported (the edge logs it at start)."""
+    return sorted({name.split(".")[0] for name in sys.modules} & set(OUR_PACKAGES))
+
+
+class Simulator:
+    """``bilivla sim`` as a child of this edge process (``services.processes.ProcessGroup``: its own
+    process group, SIGINT then SIGKILL on ``stop``; it also stops by itself when this process is gone).
+    ``start`` returns the edge config that reaches it like a cart: frame ring and socketcand."""
+
+    def __init__(self, options: SimOptions, config: EdgeConfig) -> None:
+        self.options = options
+        self.config = config
+        self.ring = f"bilivla-sim-{config.cart_id}-{os.getpid()}"
+        self.port = free_port()
+        self._group = ProcessGroup(inherit_output=True)  # its log lines go where the edge's go
+        self.pid: int | None = None
+
+    def argv(self) -> list[str]:
+        camera, zconf = self.config.camera, self.config.zenoh
+        args = ["sim", *self.options.argv(), "--cart-id", self.config.cart_id, "--ring", self.ring]
+        args += ["--fps", str(camera.fps), "--width", str(camera.width), "--height", str(camera.height)]
+        args += ["--can-channel", self.config.can.channel, "--can-port", str(self.port)]
+        args += ["--parent-pid", str(os.getpid()), "--mode", zconf.mode if zconf.mode != "router" else "peer"]
+        return args + [arg for endpoint in zconf.connect for arg in ("--connect", endpoint)]
+
+    def start(self, timeout_s: float) -> EdgeConfig:
+        """Start it and wait until it serves (its gateway's port). Raises ``EdgeStartError``."""
+        process = self._group.start("sim", self.argv())
+        self.pid = process.pid
+        log.info("simulator started (pid %d): frame ring %r, CAN gateway 127.0.0.1:%d", process.pid, self.ring,
+                 self.port)  # fmt: skip
+        try:
+            wait_port(self.port, timeout_s, process)
+        except (RuntimeError, TimeoutError) as exc:
+            self.stop()
+            raise EdgeStartError(f"the simulator did not come up ({exc}): see its lines in this log") from exc
+        camera = replace(self.config.camera, source="shm", ring=self.ring)
+        can = replace(self.config.can, interface="socketcand", socketcand_host="127.0.0.1", socketcand_port=self.port)
+        return replace(self.config, camera=camera, can=can)
+
+    def stop(self) -> None:
+        self._group.stop_all()
+
 
 def check_cart_devices(config: EdgeConfig) -> None:
     """A real cart names its camera and its CAN interface; nothing falls back to the simulator.
@@ -105,8 +131,9 @@ def check_cart_devices(config: EdgeConfig) -> None:
     if not config.camera.source:
         raise EdgeStartError(
             "camera.source is not set: the cart config must name the endoscope camera, e.g.\n"
-            '  [camera]\n  source = "opencv"\n  device = "/dev/video0"\n'
-            "(`bilivla edge --sim` runs the simulated phantom instead)"
+            '  [camera]\n  source = "shm"\n  ring = "bilivla-cart-1"\n'
+            "(with `bilivla capture --device /dev/video0 --ring bilivla-cart-1` running; `bilivla edge --sim` "
+            "runs the simulated phantom instead)"
         )
     if config.camera.source == "sim":
         raise EdgeStartError("camera.source = 'sim' is the simulated phantom: only `bilivla edge --sim` starts it")
@@ -128,42 +155,18 @@ def count_drive_fault(metrics: EdgeMetrics, fault: DriveFaultError) -> None:
 def build_edge(
     config: EdgeConfig,
     session: zenoh.Session,
-    sim: SimOptions | None = None,
     registry: CollectorRegistry | None = None,
     subscribers: list[EdgeSubscriber] | None = None,
+    camera: CameraSource | None = None,
 ) -> EdgeProcess:
-    """Build (not start) the edge agent: on the devices the config names, or with ``sim`` on the
-    simulated cart. Raises ``EdgeStartError`` naming what is missing."""
+    """Build (not start) the edge agent on the devices the config names (``camera``: a source built by
+    the caller instead, as the in-process test harness does). Raises ``EdgeStartError`` naming what is
+    missing."""
     registry = registry if registry is not None else CollectorRegistry()
     metrics = EdgeMetrics(registry, config.decision_deadline_s)
     closers: list[Any] = []
-    sim_cart: Any = None
-    sim_camera: Any = None
-    camera: CameraSource
     subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
-    if sim is not None:
-        from sim.camera import SimCamera
-        from sim.drives import SimulatedCart
-        from sim.phantom import Phantom
-
-        if config.can.interface not in ("", "virtual"):
-            raise EdgeStartError("the simulated cart needs can.interface = 'virtual'")
-        config = replace(config, can=replace(config.can, interface="virtual"))
-        sim_cart = SimulatedCart(config.can)
-        sim_cart.start()
-        closers.append(sim_cart.stop)
-        phantom = Phantom(sim.seed)
-        sim_camera = SimCamera.for_cart(
-            phantom,
-            sim_cart,
-            config.camera,
-            seed=sim.seed,
-            start=sim.start,
-            start_seed=sim.seed if sim.start_seed is None else sim.start_seed,
-        )
-        camera = sim_camera
-        subs.append(SimTruthPublisher(session, config.cart_id, sim_camera))
-    else:
+    if camera is None:
         check_cart_devices(config)
         try:
             camera = open_camera(config.camera)
@@ -178,10 +181,10 @@ def build_edge(
     # The mode gauge follows every transition, not only those that command the drives.
     supervisor.add_listener(lambda t: metrics.mode.set(MODE_VALUES[t.after.mode]))
     agent = EdgeAgent(config, session, camera, motors, supervisor, subs)
-    telemetry = ZenohTelemetry(session, config.cart_id)
+    telemetry = ZenohTelemetry(session, config.cart_id, preview_fps=config.telemetry.preview_fps)
     telemetry.attach(agent)
     closers.append(telemetry.close)
-    return EdgeProcess(agent, registry, closers, sim_cart, sim_camera)
+    return EdgeProcess(agent, registry, closers)
 
 
 def start_recorder(process: EdgeProcess, config: EdgeConfig) -> FlightRecorder:
@@ -217,19 +220,37 @@ def start_recorder(process: EdgeProcess, config: EdgeConfig) -> FlightRecorder:
 
 
 def run_edge(config: EdgeConfig, stop: threading.Event, sim: SimOptions | None = None) -> None:
-    """Run the edge until ``stop`` is set. Raises ``EdgeStartError`` naming what failed."""
-    if sim is None:
-        check_cart_devices(config)  # before anything is opened
+    """Run the edge until ``stop`` is set; with ``sim``, on ``bilivla sim`` started as a child. Raises
+    ``EdgeStartError`` naming what failed."""
+    simulator: Simulator | None = None
+    if sim is not None:
+        # Before any Zenoh session is open (never fork after opening one), and before this process is
+        # made real-time: the simulator (its renderer above all) runs at normal priority; its CAN threads
+        # raise themselves (sim/drives.py, sim/can_gateway.py).
+        simulator = Simulator(sim, config)
+        config = simulator.start(timeout_s=config.camera.first_frame_timeout_s + 20.0)
     # Before any thread starts: every thread of this process inherits it (services/realtime.py).
     make_current_thread_realtime(config.process_realtime_priority, "the edge process")
     try:
-        session = open_session(config.zenoh)
-    except ZenohConnectError as exc:
-        raise EdgeStartError(str(exc)) from exc
+        check_cart_devices(config)  # before anything is opened
+        try:
+            session = open_session(config.zenoh)
+        except ZenohConnectError as exc:
+            raise EdgeStartError(str(exc)) from exc
+        try:
+            _run_edge_session(config, session, stop)
+        finally:
+            session.close()
+    finally:
+        if simulator is not None:
+            simulator.stop()
+
+
+def _run_edge_session(config: EdgeConfig, session: zenoh.Session, stop: threading.Event) -> None:
     process: EdgeProcess | None = None
     http = None
     try:
-        process = build_edge(config, session, sim)
+        process = build_edge(config, session)
         if config.recorder.enabled:  # the flight recorder: attached before the first step, closed after the agent
             process.closers.append(start_recorder(process, config).close)
         try:
@@ -237,6 +258,12 @@ def run_edge(config: EdgeConfig, stop: threading.Event, sim: SimOptions | None =
         except (MotorError, CameraError) as exc:
             raise EdgeStartError(str(exc)) from exc
         freeze_startup_objects()  # no collector pause over what start-up built (services/realtime.py)
+        log.info(
+            "edge packages loaded: %s (camera %s, CAN %s)",
+            ", ".join(loaded_packages()),
+            config.camera.source,
+            config.can.interface,
+        )
         if config.metrics_port:
             http, _ = serve_metrics(process.registry, config.metrics_host, config.metrics_port)
         stop.wait()
@@ -245,4 +272,3 @@ def run_edge(config: EdgeConfig, stop: threading.Event, sim: SimOptions | None =
             http.shutdown()
         if process is not None:
             process.close()
-        session.close()

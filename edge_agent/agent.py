@@ -179,7 +179,7 @@ class EdgeAgent:
                     event, source = DriveFault(str(refused)), StepSource.DRIVE
                     command = self.supervisor.handle(event)
             if command is not None:
-                self._execute(command)
+                self._execute(command, report_failure=not isinstance(event, DriveFault))
             state = self.supervisor.state
             if state.mode is Mode.IDLE and not state.position_synced and not isinstance(event, PositionSynced):
                 # After a reset the drives may have been moved by hand: learn where they are (an
@@ -220,7 +220,10 @@ class EdgeAgent:
             return exc
         return None
 
-    def _execute(self, command: Command) -> None:
+    def _execute(self, command: Command, report_failure: bool = True) -> None:
+        """Send ``command``; a refusal is reported to the supervisor as a drive fault, unless the command
+        answers a drive fault already (a quick stop the dead bus refuses would otherwise report itself
+        again, without end)."""
         try:
             if command.kind is CommandKind.MOVE:
                 self.motors.send_setpoint(command.target)
@@ -230,6 +233,8 @@ class EdgeAgent:
                 self.motors.hold()
         except MotorError as exc:
             log.error("drives refused a command: %s", exc)
+            if not report_failure:
+                return
             # Reported to the supervisor outside the lock holder's call chain: it latches a fault.
             self._drive_problems.put(exc)
 
@@ -328,6 +333,7 @@ class EdgeAgent:
             epoch=epoch,
             seq=seq,
             capture_mono_ns=int(frame.captured_mono * 1e9),
+            frame_id=frame.index,
             stage=STAGE_TO_PB[stage],
             instruction=self._instruction or stage.instruction,
             jpeg=jpeg,

@@ -10,13 +10,16 @@ Exceptions::
      ├── CameraUnavailableError   the device or file cannot be opened / stopped delivering
      └── CameraStaleError         the newest frame is older than the caller allows
 
-Sources are chosen by name (``opencv``, ``file``; the simulator registers ``sim`` from the
-composition root) with lazy imports, like python-can's interface table.
+Sources are chosen by name (``opencv``, ``file``, ``shm``) with lazy imports, like python-can's interface
+table. ``shm`` reads the shared-memory frame ring (``edge_agent.frame_ring``) that another process
+writes: ``bilivla capture`` from a capture device, or the simulator; a cart runs camera → ring → edge
+whichever writes it.
 """
 
 from __future__ import annotations
 
 import importlib
+import logging
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -27,6 +30,8 @@ from typing import Any
 import numpy as np
 
 from edge_agent.config import CameraConfig
+
+log = logging.getLogger(__name__)
 
 
 class CameraError(RuntimeError):
@@ -44,8 +49,8 @@ class CameraStaleError(CameraError):
 @dataclass(frozen=True, slots=True)
 class Frame:
     image: np.ndarray  # H×W×3 uint8, BGR (OpenCV order)
-    captured_mono: float  # time.monotonic() when it was grabbed
-    index: int  # increasing per source
+    captured_mono: float  # time.monotonic() when it was captured (CLOCK_MONOTONIC: one clock per host)
+    index: int  # the camera's frame number, increasing per source (the ring's frame id for ``shm``)
 
     def age_s(self, now: float | None = None) -> float:
         return (time.monotonic() if now is None else now) - self.captured_mono
@@ -64,12 +69,14 @@ class CameraSource(ABC):
 
     def __init__(self, fps: float = 30.0) -> None:
         self.fps = fps
+        # How often the capture thread asks for a frame (a source that polls may ask more often).
+        self.poll_period_s = 1.0 / fps
         self._latest: Frame | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._listeners: list[FrameListener] = []
-        self._index = 0
+        self._index = 1  # frame numbers count from 1: 0 means none on the wire
         self.error: BaseException | None = None
 
     @abstractmethod
@@ -80,6 +87,16 @@ class CameraSource(ABC):
 
     def _close(self) -> None:  # noqa: B027 - optional hook
         pass
+
+    def _next_frame(self) -> Frame | None:
+        """The next frame, stamped now and numbered by this source; a source whose frames carry their
+        own capture time and number (the frame ring) overrides this instead of ``_grab``."""
+        image = self._grab()
+        if image is None:
+            return None
+        frame = Frame(image, time.monotonic(), self._index)
+        self._index += 1
+        return frame
 
     def add_listener(self, listener: FrameListener) -> None:
         self._listeners.append(listener)
@@ -123,17 +140,15 @@ class CameraSource(ABC):
         return frame
 
     def _run(self) -> None:
-        period = 1.0 / self.fps
+        period = self.poll_period_s
         next_t = time.monotonic()
         while not self._stop.is_set():
             try:
-                image = self._grab()
+                frame = self._next_frame()
             except Exception as exc:  # a dying device: keep the error, stop delivering
                 self.error = exc
                 return
-            if image is not None:
-                frame = Frame(image, time.monotonic(), self._index)
-                self._index += 1
+            if frame is not None:
                 with self._lock:
                     self._latest = frame
                 for listener in self._listeners:
@@ -199,12 +214,108 @@ class VideoFileCamera(OpenCVCamera):
         return image
 
 
+class ShmCamera(CameraSource):
+    """The newest frames of the shared-memory frame ring ``ring`` (``edge_agent.frame_ring``) that
+    another process writes (``bilivla capture`` or the simulator), with the writer's capture times
+    and frame ids.
+
+    The capture thread polls the ring every ``poll_period_s`` (a read of one counter; a frame is copied
+    only when a new one is there), so a frame reaches the edge within that of being written. When no
+    new frame came for ``reattach_after_s`` it looks whether a restarted writer made a new ring under
+    the same name and follows it; until then the frames simply age, and the step's frame-age check
+    (``read_latest``) turns that into a stale-camera fault, naming the writer when it has exited.
+    """
+
+    def __init__(
+        self,
+        ring: str,
+        width: int,
+        height: int,
+        fps: float,
+        poll_period_s: float = 0.002,
+        reattach_after_s: float = 0.5,
+    ) -> None:
+        super().__init__(fps)
+        self.ring = ring
+        self.width, self.height = width, height
+        self.poll_period_s = poll_period_s
+        self.reattach_after_s = reattach_after_s
+        self._reader: Any = None
+        self._last_id = 0
+        self._last_new = 0.0
+        self._last_look = 0.0
+
+    def _attach(self) -> Any:
+        from edge_agent.frame_ring import FrameRingError, FrameRingReader
+
+        try:
+            reader = FrameRingReader.open(self.ring)
+        except FrameRingError as exc:
+            raise CameraUnavailableError(str(exc)) from exc
+        if reader.shape != (self.height, self.width, 3):
+            reader.close()
+            raise CameraUnavailableError(
+                f"frame ring {self.ring!r} holds {reader.shape[1]}×{reader.shape[0]} frames, the camera config says "
+                f"{self.width}×{self.height}"
+            )
+        return reader
+
+    def _open(self) -> None:
+        self._reader = self._attach()
+        self._last_new = self._last_look = time.monotonic()
+
+    def _grab(self) -> np.ndarray | None:  # frames come with their own stamps: see _next_frame
+        frame = self._next_frame()
+        return None if frame is None else frame.image
+
+    def _next_frame(self) -> Frame | None:
+        got = self._reader.read_latest(self._last_id)
+        now = time.monotonic()
+        if got is None:
+            if now - self._last_new > self.reattach_after_s and now - self._last_look > self.reattach_after_s:
+                self._last_look = now
+                self._follow_restarted_writer()
+            return None
+        self._last_id, self._last_new = got.frame_id, now
+        return Frame(got.image, got.captured_ns / 1e9, got.frame_id)
+
+    def _follow_restarted_writer(self) -> None:
+        try:
+            fresh = self._attach()
+        except CameraUnavailableError:
+            return
+        old = self._reader
+        if (fresh.created_ns, fresh.writer_pid) == (old.created_ns, old.writer_pid):
+            fresh.close()
+            return
+        log.warning("frame ring %r has a new writer (process %d): following it", self.ring, fresh.writer_pid)
+        self._reader, self._last_id = fresh, 0
+        old.close()
+
+    def read_latest(self, max_age_s: float) -> Frame:
+        try:
+            return super().read_latest(max_age_s)
+        except CameraStaleError as exc:
+            reader = self._reader
+            if reader is not None and not reader.writer_alive():
+                raise CameraStaleError(
+                    f"{exc}: the writer of frame ring {self.ring!r} (process {reader.writer_pid}) has exited"
+                ) from None
+            raise
+
+    def _close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+
 CameraFactory = Callable[[CameraConfig], CameraSource]
 
 # name -> "module:callable" (lazy) or a factory registered at run time by the composition root.
 CAMERA_SOURCES: dict[str, str | CameraFactory] = {
     "opencv": "edge_agent.camera:_opencv_from_config",
     "file": "edge_agent.camera:_file_from_config",
+    "shm": "edge_agent.camera:_shm_from_config",
 }
 
 
@@ -216,6 +327,12 @@ def _file_from_config(config: CameraConfig) -> CameraSource:
     if not config.path:
         raise CameraUnavailableError("camera.source = 'file' needs camera.path")
     return VideoFileCamera(config.path, config.width, config.height, config.fps)
+
+
+def _shm_from_config(config: CameraConfig) -> CameraSource:
+    if not config.ring:
+        raise CameraUnavailableError("camera.source = 'shm' needs camera.ring (the frame ring's name)")
+    return ShmCamera(config.ring, config.width, config.height, config.fps)
 
 
 def register_camera_source(name: str, factory: str | CameraFactory) -> None:

@@ -13,11 +13,14 @@ from services.config import ConfigError, ZenohConfig, require_positive
 
 @dataclass
 class CameraConfig:
-    # opencv (a capture device) or file (a video file); a cart's config must name it (there is no
-    # default: only `bilivla edge --sim` runs the simulated phantom, as source "sim").
+    # shm (the shared-memory frame ring `bilivla capture` writes from the capture device), opencv (the
+    # device itself) or file (a video file); a cart's config must name it (there is no default: only
+    # `bilivla edge --sim` runs the simulated phantom, which writes a ring of its own).
     source: str = ""
     # OpenCV device index or path, for source = "opencv".
     device: str = "0"
+    # Name of the frame ring, for source = "shm" (/dev/shm/<ring>; `bilivla capture --ring` writes it).
+    ring: str = ""
     # Video file, for source = "file"; it loops at its end.
     path: str = ""
     fps: float = 30.0
@@ -169,6 +172,23 @@ class RecorderConfig:
 
 
 @dataclass
+class TelemetryConfig:
+    # Camera preview for operators (bilivla/cart/<c>/camera): at most this many of the camera's frames a
+    # second, in every mode (idle, paused, stepping), besides the frame of every model step.
+    preview_fps: float = 15.0
+    # JPEG quality of the preview frames (the frames of model steps go out as the model got them).
+    preview_jpeg_quality: int = 70
+
+    def validate(self) -> None:
+        if self.preview_fps < 0:
+            raise ConfigError(
+                f"telemetry.preview_fps must not be negative (0 turns the preview off), not {self.preview_fps}"
+            )
+        if not 1 <= self.preview_jpeg_quality <= 100:
+            raise ConfigError(f"telemetry.preview_jpeg_quality must be in 1..100, not {self.preview_jpeg_quality}")
+
+
+@dataclass
 class EdgeConfig:
     cart_id: str = "cart-1"
     # Inference pool the cart queries: bilivla/infer/<pool>.
@@ -195,11 +215,13 @@ class EdgeConfig:
     supervisor: SupervisorConfig = field(default_factory=SupervisorConfig)
     wall_detector: WallDetectorConfig = field(default_factory=WallDetectorConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def validate(self) -> None:
         self.zenoh.validate()
         self.can.validate()
         self.recorder.validate()
+        self.telemetry.validate()
         require_positive(self, "step_hz", "decision_deadline_s")
         if not 0 <= self.process_realtime_priority < max(1, self.can.realtime_priority):
             raise ConfigError(

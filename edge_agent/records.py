@@ -9,7 +9,7 @@ from typing import Protocol
 
 from google.protobuf.message import Message
 
-from edge_agent.camera import Frame
+from edge_agent.camera import CameraSource, Frame
 from edge_agent.inference import InferenceResult
 from edge_agent.supervisor import Command, Event
 from services.domain import Stage
@@ -46,7 +46,9 @@ class EdgeSubscriber(Protocol):
 
 
 class EdgeSubscriberHost(Protocol):
-    """What subscribers attach to (the edge agent): its step subscribers and its wire-message listeners."""
+    """What subscribers attach to (the edge agent): its step subscribers, its wire-message listeners and
+    its camera (whose frame listeners run in the camera's thread)."""
 
     subscribers: list[EdgeSubscriber]
     message_listeners: list[Callable[[Message], None]]
+    camera: CameraSource

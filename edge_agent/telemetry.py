@@ -1,9 +1,12 @@
-"""Edge → all telemetry: EdgeState and ExecutedDecision messages, and the subscribers that carry them
-out of the loop (Zenoh for operators and servers, Prometheus for dashboards). The loop itself
-publishes nothing: it hands its steps and wire messages to these, as openpi's runtime does."""
+"""Edge → all telemetry: EdgeState and ExecutedDecision messages, the camera preview, and the
+subscribers that carry them out of the loop (Zenoh for operators and servers, Prometheus for
+dashboards). The loop itself publishes nothing: it hands its steps and wire messages to these, as
+openpi's runtime does."""
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
 from collections.abc import Sequence
 from typing import cast
@@ -11,14 +14,18 @@ from typing import cast
 import zenoh
 from google.protobuf.message import Message
 
+from edge_agent.camera import Frame
 from edge_agent.metrics import EdgeMetrics
 from edge_agent.motors import DriveStatus
 from edge_agent.records import EdgeSubscriberHost, StepRecord
 from edge_agent.supervisor import CommandKind, SupervisorState
 from protos import pb
 from services import keys
+from services.codec import encode_jpeg
 from services.domain import Joints
-from services.wire import MODE_TO_PB, STAGE_TO_PB, action_to_pb, joints_to_pb, reason_to_pb
+from services.wire import MODE_TO_PB, STAGE_TO_PB, PreviewTag, action_to_pb, joints_to_pb, reason_to_pb
+
+log = logging.getLogger(__name__)
 
 
 def drive_report(status: DriveStatus) -> pb.DriveReport:
@@ -86,6 +93,7 @@ def executed_message(cart_id: str, record: StepRecord) -> pb.ExecutedDecision:
         mode=MODE_TO_PB[command.mode],
         stage=STAGE_TO_PB[record.stage] if record.stage is not None else pb.STAGE_UNSPECIFIED,
         sent_mono_ns=int(record.sent_mono * 1e9),
+        frame_id=record.frame.index if record.frame is not None else 0,
     )
     result = record.result
     if result is not None:
@@ -123,21 +131,39 @@ class MetricsSubscriber:
 
 class ZenohTelemetry:
     """Publishes what the edge does for everyone watching the cart: an ExecutedDecision after every
-    command (``bilivla/cart/<c>/executed``), every EdgeState the agent states (``…/state``), and the JPEG
-    each request was built from as the camera preview (``…/camera``, dropped when congested, the seq as
-    attachment). Subscribe it with ``attach(agent)`` before ``agent.start()``."""
+    command (``bilivla/cart/<c>/executed``), every EdgeState the agent states (``…/state``), and the
+    camera preview (``…/camera``, dropped when congested, a ``PreviewTag`` as attachment): the JPEG each
+    request was built from (tagged with its frame and the step's seq), and, in every mode, the camera's
+    newest frame at most ``preview_fps`` times a second (tagged with its frame only; a tick is skipped
+    when a step's frame went out since the last one, so stepping adds no encoding). The preview frames
+    are encoded in a thread of their own, never in the camera's or the loop's. Subscribe it with
+    ``attach(agent)`` before ``agent.start()``; ``preview_fps = 0`` turns the live preview off."""
 
-    def __init__(self, session: zenoh.Session, cart_id: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, cart_id: str, preview_fps: float = 15.0, preview_quality: int = 70
+    ) -> None:
         self.cart_id = cart_id
+        self.preview_fps = preview_fps
+        self.preview_quality = preview_quality
+        self.previews_sent = 0  # live preview frames published (besides the steps' frames)
         self._state = session.declare_publisher(keys.state(cart_id))
         self._executed = session.declare_publisher(keys.executed(cart_id))
         self._camera = session.declare_publisher(
             keys.camera(cart_id), congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW
         )
+        self._newest: Frame | None = None
+        self._step_frame_sent = False
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
 
     def attach(self, agent: EdgeSubscriberHost) -> None:
         agent.subscribers.append(self)
         agent.message_listeners.append(self.on_message)
+        if self.preview_fps > 0:
+            agent.camera.add_listener(self._on_frame)
+            self._thread = threading.Thread(target=self._run_preview, name="edge-preview", daemon=True)
+            self._thread.start()
 
     def on_step(self, record: StepRecord) -> None:
         self._executed.put(executed_message(self.cart_id, record).SerializeToString())
@@ -146,8 +172,37 @@ class ZenohTelemetry:
         if isinstance(message, pb.EdgeState):
             self._state.put(message.SerializeToString())
         elif isinstance(message, pb.Observation):
-            self._camera.put(message.jpeg, attachment=str(message.seq).encode())
+            self._camera.put(message.jpeg, attachment=PreviewTag(message.frame_id, message.seq).attachment())
+            with self._lock:
+                self._step_frame_sent = True
+
+    def _on_frame(self, frame: Frame) -> None:
+        # The camera thread: keep a reference, nothing more.
+        with self._lock:
+            self._newest = frame
+
+    def _run_preview(self) -> None:
+        period = 1.0 / self.preview_fps
+        sent_index: int | None = None
+        while not self._stop.wait(period):
+            with self._lock:
+                frame, stepped = self._newest, self._step_frame_sent
+                self._step_frame_sent = False
+            if frame is None or stepped or frame.index == sent_index:
+                continue
+            try:
+                jpeg = encode_jpeg(frame.image, self.preview_quality)
+                self._camera.put(jpeg, attachment=PreviewTag(frame.index).attachment())
+            except Exception:  # the preview must never take the edge down: say so and go on
+                log.exception("camera preview frame not sent")
+                continue
+            sent_index = frame.index
+            self.previews_sent += 1
 
     def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
         for publisher in (self._state, self._executed, self._camera):
             publisher.undeclare()

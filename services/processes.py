@@ -38,8 +38,12 @@ def wait_port(port: int, timeout_s: float = 10.0, process: subprocess.Popen[byte
 
 
 class ProcessGroup:
-    def __init__(self, log_dir: Path | None = None) -> None:
+    """Our child processes by name. Their output goes to ``<log_dir>/<name>.log``; without a ``log_dir``
+    it is dropped, or with ``inherit_output`` goes where this process's own goes."""
+
+    def __init__(self, log_dir: Path | None = None, inherit_output: bool = False) -> None:
         self.log_dir = log_dir
+        self.inherit_output = inherit_output
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         if log_dir is not None:
             log_dir.mkdir(parents=True, exist_ok=True)
@@ -48,7 +52,7 @@ class ProcessGroup:
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
         """Start ``python -m apps.cli ARGS`` named ``name``; its output goes to ``<log_dir>/<name>.log``."""
-        out: int | IO[bytes] = subprocess.DEVNULL
+        out: int | IO[bytes] | None = None if self.inherit_output else subprocess.DEVNULL
         if self.log_dir is not None:
             self.log_dir.mkdir(parents=True, exist_ok=True)
             out = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
@@ -57,7 +61,7 @@ class ProcessGroup:
         proc = subprocess.Popen(
             [sys.executable, "-m", "apps.cli", *args],
             stdout=out,
-            stderr=subprocess.STDOUT,
+            stderr=None if out is None else subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,
             env=env,

@@ -6,6 +6,7 @@ protobuf on the wire.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import cast
 
 from protos import pb
@@ -75,3 +76,27 @@ def is_model_step(executed: pb.ExecutedDecision) -> bool:
         or executed.HasField("decision")
         or (reason is not None and reason.is_request_failure)
     )
+
+
+@dataclass(frozen=True, slots=True)
+class PreviewTag:
+    """What a camera preview sample (``bilivla/cart/<c>/camera``, JPEG payload) says in its attachment:
+    the camera's frame number and, for the frame a model step was built from, that step's ``seq``."""
+
+    frame_id: int
+    seq: int | None = None  # None: a live preview frame, no step was decided on it
+
+    def attachment(self) -> bytes:
+        return f"frame={self.frame_id}".encode() + (b"" if self.seq is None else f" seq={self.seq}".encode())
+
+    @classmethod
+    def parse(cls, raw: bytes | None) -> PreviewTag | None:
+        """The tag of an attachment; None when there is none or it does not parse."""
+        if not raw:
+            return None
+        try:
+            fields = dict(item.split("=", 1) for item in raw.decode("ascii").split())
+            seq = fields.get("seq")
+            return cls(int(fields["frame"]), None if seq is None else int(seq))
+        except (UnicodeDecodeError, ValueError, KeyError):
+            return None

@@ -1,7 +1,9 @@
 """An edge agent on the simulated cart, in the test's own process, against a Zenoh router on loopback.
 
 The simulated drives stay inspectable (set-points received, quick stops) because python-can's
-virtual bus lives in this process; the model server can run as a real separate process.
+virtual bus lives in this process; the model server can run as a real separate process. The edge is
+``apps.edge.build_edge``'s, given the simulated camera instead of opening one (``bilivla edge --sim``
+runs the simulator in a process of its own; these tests need its drives in theirs).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from typing import Any
 
 import zenoh
 
-from apps.edge import EdgeProcess, SimOptions, build_edge
+from apps.edge import EdgeProcess, build_edge
 from edge_agent.agent import EdgeAgent
 from edge_agent.config import EdgeConfig
 from edge_agent.records import StepRecord
@@ -22,7 +24,9 @@ from services import keys
 from services.config import load
 from services.operator import CartLink
 from services.zenoh_session import client_config, open_session
+from sim.camera import SimCamera
 from sim.drives import SimulatedCart
+from sim.phantom import Phantom
 from tests.waiting import edge_priority
 
 
@@ -43,6 +47,7 @@ class SimEdge:
             "cart_id": self.cart_id,
             "zenoh.mode": "client",
             "zenoh.connect": [f"tcp/127.0.0.1:{router_port}"],
+            "can.interface": "virtual",
             "can.channel": f"test-{uuid.uuid4().hex}",
             "metrics_port": 0,
             "step_hz": 5.0,
@@ -59,9 +64,13 @@ class SimEdge:
         with edge_priority():
             self.session = open_session(self.config.zenoh)
             self.recorder = Recorder()
+            self.cart = SimulatedCart(self.config.can)
+            self.cart.start()
+            self.camera = SimCamera.for_cart(Phantom(seed), self.cart, self.config.camera, seed=seed)
             self.process: EdgeProcess = build_edge(
-                self.config, self.session, SimOptions(seed), subscribers=[self.recorder]
+                self.config, self.session, subscribers=[self.recorder], camera=self.camera
             )
+            self.process.closers.insert(0, self.cart.stop)  # closed last, after the master let go
             self.process.agent.start()
         self.operator_session = open_session(client_config(router_port))
         self.link = CartLink(self.operator_session, self.cart_id, operator_id="test")
@@ -70,11 +79,6 @@ class SimEdge:
     @property
     def agent(self) -> EdgeAgent:
         return self.process.agent
-
-    @property
-    def cart(self) -> SimulatedCart:
-        cart: SimulatedCart = self.process.sim_cart
-        return cart
 
     @property
     def mode(self) -> str:

@@ -60,7 +60,10 @@ def test_cli_errors_are_clear(router_port: int) -> None:
 @pytest.mark.parametrize(
     ("toml", "words"),
     [
-        ('cart_id = "cart-7"\n', ["camera.source is not set", 'source = "opencv"', "bilivla edge --sim"]),
+        (
+            'cart_id = "cart-7"\n',
+            ["camera.source is not set", 'source = "shm"', "bilivla capture --device", "bilivla edge --sim"],
+        ),
         (
             'cart_id = "cart-7"\n[camera]\nsource = "opencv"\n',
             ["can.interface is not set", 'interface = "socketcan"', "bilivla edge --sim"],

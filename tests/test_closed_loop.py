@@ -163,7 +163,7 @@ def test_camera_lost_mid_run_holds_and_latches(router_port: int, edge: SimEdge, 
         edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
         edge.wait(lambda: len(edge.model_steps()) >= 2, 10, "two model steps")
         lost = time.monotonic()
-        edge.process.sim_camera.stop()  # the cable is pulled: no more frames
+        edge.camera.stop()  # the cable is pulled: no more frames
         edge.wait(lambda: edge.mode == "fault", edge.config.camera.max_frame_age_s + 2 * STEP + 2, "the fault")
         assert edge.agent.supervisor.state.last_reason is not None
         assert edge.agent.supervisor.state.last_reason.value == "camera_stale"

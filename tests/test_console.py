@@ -33,6 +33,7 @@ from protos import pb
 from services import keys
 from services.domain import ControlCommand, Stage
 from services.processes import free_port, wait_port
+from services.wire import PreviewTag
 from tests.waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -70,9 +71,11 @@ def test_same_origin_and_frame_layout() -> None:
     assert same_origin({"host": "127.0.0.1:8090"})
     assert same_origin({"host": "127.0.0.1:8090", "origin": "http://127.0.0.1:8090"})
     assert not same_origin({"host": "127.0.0.1:8090", "origin": "http://evil.example"})
-    message = frame_message(42, b"\xff\xd8jpeg")
+    message = frame_message(PreviewTag(frame_id=7, seq=42), b"\xff\xd8jpeg")
     (length,) = struct.unpack(">I", message[:4])
-    assert json.loads(message[4 : 4 + length]) == {"seq": 42} and message[4 + length :] == b"\xff\xd8jpeg"
+    assert json.loads(message[4 : 4 + length]) == {"frame": 7, "seq": 42} and message[4 + length :] == b"\xff\xd8jpeg"
+    assert PreviewTag.parse(PreviewTag(frame_id=9).attachment()) == PreviewTag(frame_id=9, seq=None)
+    assert PreviewTag.parse(b"seq=3") is None and PreviewTag.parse(b"\xff") is None and PreviewTag.parse(None) is None
 
 
 # ----------------------------------------------------------------------------------------- the service
@@ -106,8 +109,8 @@ class FakeEdge:
                 state = pb.EdgeState(cart_id=self.cart_id, mode=pb.MODE_PAUSED, stage=pb.STAGE_LUMEN_TRAVERSAL)
                 self._state.put(state.SerializeToString())
 
-    def frame(self, seq: int, jpeg: bytes) -> None:
-        self.session.put(keys.camera(self.cart_id), jpeg, attachment=str(seq).encode())
+    def frame(self, frame_id: int, jpeg: bytes, seq: int | None = None) -> None:
+        self.session.put(keys.camera(self.cart_id), jpeg, attachment=PreviewTag(frame_id, seq).attachment())
 
     def drop_token(self) -> None:
         self._token.undeclare()
@@ -177,12 +180,12 @@ def test_service_streams_state_and_sends_commands(console_service: tuple[str, Fa
         wait_for(lambda: len(edge.controls) == 1 and len(edge.stages) == 1, 5, "the commands on Zenoh")
         assert edge.controls[0].command == pb.CONTROL_ESTOP and edge.controls[0].operator_id == "console"
         assert edge.stages[0].stage == pb.STAGE_CALCULUS_LOCALISATION and edge.stages[0].operator_id == "console"
-        # The newest preview frame arrives as one binary message.
-        edge.frame(7, b"\xff\xd8 not really a jpeg")
+        # The newest preview frame arrives as one binary message, tagged with its frame (and step).
+        edge.frame(7, b"\xff\xd8 not really a jpeg", seq=3)
         while not isinstance(message := ws.recv(timeout=5), bytes):
             pass
         (length,) = struct.unpack(">I", message[:4])
-        assert json.loads(message[4 : 4 + length]) == {"seq": 7}
+        assert json.loads(message[4 : 4 + length]) == {"frame": 7, "seq": 3}
         # State stops: lost after the timeout, with the reason; the token goes: lost for that reason.
         edge.publishing.clear()
         assert "no EdgeState for" in _status(ws, lambda s: s["edge"]["lost"])["edge"]["reason"]
@@ -335,6 +338,11 @@ def test_console_in_chromium(tmp_path: Path) -> None:
         ], sent
         # The E-STOP pressed while the service was down was not delivered later (nothing is replayed).
         assert all("http" not in c.reason for _, c in stack.commands if isinstance(c, pb.Control))
+    # Frames kept coming while idle and while paused (the preview does not depend on stepping).
+    for name in ("idle-live", "paused-live"):
+        seen_live = next(e for e in events if e["event"] == name)
+        assert seen_live["after"]["n"] >= seen_live["before"]["n"] + 5, seen_live
+        assert seen_live["after"]["id"] > seen_live["before"]["id"], seen_live
     live = next(e for e in events if e["event"] == "live")
     assert live["second"]["seq"] > live["first"]["seq"] and live["second"]["hash"] != live["first"]["hash"]
     lost = next(e for e in events if e["event"] == "edge-lost")

@@ -6,7 +6,7 @@
 //  * no data from the service for LINK_TIMEOUT_MS, or the service reporting the edge lost, shows
 //    EDGE LOST and disables motion commands; E-STOP is never disabled;
 //  * a command is "sent" when the service acknowledged it and "done" only when the edge's state shows it.
-import { drawFrame, stepOverlay } from "./overlay.js";
+import { drawFocus, drawFrame, stepOverlay } from "./overlay.js";
 
 const LINK_TIMEOUT_MS = 1000;
 const CONFIRM_TIMEOUT_MS = 1500;
@@ -17,11 +17,13 @@ const EXPECT = { enable: "autonomous", pause: "paused", resume: "autonomous", re
 const $ = (id) => document.getElementById(id);
 const canvas = $("video");
 const ctx = canvas.getContext("2d");
+const decisionCtx = $("decision").getContext("2d");
 const spark = $("sparkline").getContext("2d");
 
 // Read by the browser tests and the estop benchmark (tests/console, bench/console_estop.py).
 const diag = (window.__bilivla = {
-  frames: 0, lastFrameSeq: null, estops: [], status: null, acks: [], notices: [], wsOpen: false,
+  frames: 0, liveFrames: 0, lastFrameId: null, lastFrameSeq: null, focusRadiusPx: null,
+  estops: [], status: null, acks: [], notices: [], wsOpen: false,
   edgeOk: () => edgeOk(), // what the page believes (its link to the service included)
 });
 
@@ -30,9 +32,10 @@ let backoffMs = 250;
 let lastMessageAt = -Infinity;
 let status = null;
 let nextId = 1;
-let frame = null; // { seq, image }
+let frame = null; // the live view: the newest frame of either kind { id, seq, image, refs }
+let stepFrame = null; // the newest frame a model step was decided on (seq set)
 let decoding = false;
-let queuedFrame = null;
+const queued = { live: null, step: null };
 let lastEstopAt = -Infinity;
 // E-STOP feedback: "ready", "sent" (waiting for the edge's state), "unconfirmed" (not seen within 1 s:
 // stays until the edge shows ESTOP, because an operator must never believe a stop that did not happen).
@@ -93,28 +96,48 @@ function onFrame(buffer) {
   const headerLength = view.getUint32(0);
   const header = JSON.parse(new TextDecoder().decode(new Uint8Array(buffer, 4, headerLength)));
   const jpeg = new Blob([new Uint8Array(buffer, 4 + headerLength)], { type: "image/jpeg" });
-  queuedFrame = { seq: header.seq, jpeg };
+  // A step's frame (seq set) is kept for its decision's overlay; every frame is the live view.
+  queued[header.seq === null ? "live" : "step"] = { id: header.frame, seq: header.seq, jpeg };
   if (!decoding) decodeNext();
 }
 
 async function decodeNext() {
-  // Only the newest frame is decoded: a slow page skips frames, it never lags behind.
+  // Only the newest frame of each kind is decoded: a slow page skips frames, it never lags behind.
   decoding = true;
-  while (queuedFrame) {
-    const { seq, jpeg } = queuedFrame;
-    queuedFrame = null;
+  while (queued.step || queued.live) {
+    const kind = queued.step ? "step" : "live";
+    const { id, seq, jpeg } = queued[kind];
+    queued[kind] = null;
     try {
       const image = await createImageBitmap(jpeg);
-      if (frame && frame.image) frame.image.close();
-      frame = { seq, image };
+      const decoded = { id, seq, image, refs: 1 };
+      if (kind === "step") {
+        release(stepFrame);
+        stepFrame = decoded;
+        decoded.refs += 1;
+        diag.lastFrameSeq = seq;
+      } else {
+        diag.liveFrames += 1;
+      }
+      if (!frame || id >= frame.id) {
+        release(frame);
+        frame = decoded;
+      } else {
+        release(decoded);
+      }
       diag.frames += 1;
-      diag.lastFrameSeq = seq;
+      diag.lastFrameId = Math.max(diag.lastFrameId ?? 0, id);
       drawView();
     } catch (err) {
       notice(`a frame could not be decoded: ${err}`, true);
     }
   }
   decoding = false;
+}
+
+function release(decoded) {
+  // One bitmap may be both the live view and the step's frame: closed when neither holds it.
+  if (decoded && --decoded.refs === 0) decoded.image.close();
 }
 
 // ------------------------------------------------------------------------------------------ commands
@@ -297,22 +320,33 @@ function reasonText(reason) {
 function drawView() {
   const view = $("view");
   const step = status && status.step;
-  const onFrame = frame && step && step.seq === frame.seq ? step : null;
+  // The overlay of a step is drawn only on the frame that step was decided on.
+  const onFrame = frame && frame.seq !== null && step && step.seq === frame.seq ? step : null;
   drawFrame(ctx, frame ? frame.image : null, onFrame ? stepOverlay(onFrame) : null);
+  const radius = status ? status.focus_radius_px : null;
+  if (frame && radius) {
+    drawFocus(ctx, radius, frame.image.width);
+    diag.focusRadiusPx = radius;
+  }
+  const decided = stepFrame && step && step.seq === stepFrame.seq ? step : null;
+  drawFrame(decisionCtx, stepFrame ? stepFrame.image : null, decided ? stepOverlay(decided) : null);
+  $("decision-info").textContent = stepFrame
+    ? `step #${stepFrame.seq} on frame #${stepFrame.id}${decided ? (decided.decision ? "" : " · no valid decision") : " · decision pending"}`
+    : "no model step yet";
 
   const age = status && status.frame ? status.frame.age_s : null;
   $("frame-info").textContent = frame
-    ? `frame #${frame.seq}${age !== null ? ` · ${age.toFixed(1)} s old` : ""}${onFrame ? (onFrame.decision ? "" : " · no valid decision on this frame") : " · no decision on this frame yet"}`
-    : "no frame yet (the edge sends frames while it steps: set a stage and enable)";
+    ? `frame #${frame.id}${age !== null ? ` · ${age.toFixed(1)} s old` : ""}${onFrame ? ` · step #${onFrame.seq}${onFrame.decision ? "" : " · no valid decision on this frame"}` : " · live"}`
+    : "no frame yet (waiting for the edge's camera preview)";
   const stale = frame && age !== null && age > 1.0;
   view.classList.toggle("is-stale", !!stale);
   $("stale").classList.toggle("hidden", !stale);
-  $("stale").textContent = stale ? `LAST FRAME · ${age.toFixed(1)} s old · the edge sends frames only while it steps` : "";
+  $("stale").textContent = stale ? `LAST FRAME · ${age.toFixed(1)} s old · no live frame from the edge` : "";
 
   // The supervisor overrode the model on this frame, or has done something since (wall contact, fault).
   const last = status && status.last_command;
   let override = onFrame && onFrame.reason ? onFrame : null;
-  if (last && last.reason && frame && last.seq >= frame.seq) override = last;
+  if (last && last.reason && stepFrame && last.seq >= stepFrame.seq) override = last;
   const banner = $("override");
   banner.classList.toggle("hidden", !override);
   view.classList.toggle("overridden", !!override);

@@ -82,6 +82,23 @@ function arrow(ctx, x0, y0, x1, y1, width, colour) {
   ctx.stroke();
 }
 
+/**
+ * The paper's focus region (Sec. III-B: a target centre within τ = 44 px of the image centre is
+ * "centred"), a dashed circle over the live view. `radiusPx` is at the frame's resolution.
+ */
+export function drawFocus(ctx, radiusPx, frameWidth) {
+  const { width: w, height: h } = ctx.canvas;
+  const r = radiusPx * (w / (frameWidth || 640));
+  ctx.save();
+  ctx.strokeStyle = "rgba(255,255,255,0.8)";
+  ctx.lineWidth = 1.5;
+  ctx.setLineDash([5, 4]);
+  ctx.beginPath();
+  ctx.arc(w / 2, h / 2, r, 0, 2 * Math.PI);
+  ctx.stroke();
+  ctx.restore();
+}
+
 /** Overlay of a step (ExecutedDecision JSON) as drawFrame wants it: what the edge executed. */
 export function stepOverlay(step) {
   const d = step.decision;

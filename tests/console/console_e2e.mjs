@@ -29,6 +29,17 @@ await runInBrowser(async (browser) => {
   check(!(await page.isVisible("#lost")), "no EDGE LOST banner while the edge is up");
   check(!(await disabled("#estop")), "E-STOP enabled");
   check(await disabled("#btn-enable"), "Enable disabled without a stage");
+  // The live view runs while idle: the camera's frames keep coming, with the paper's focus region.
+  const liveFor = async (what) => {
+    const before = await page.evaluate(() => ({ id: window.__bilivla.lastFrameId ?? 0, n: window.__bilivla.liveFrames }));
+    const t0 = Date.now();
+    await until(page, (b) => window.__bilivla.liveFrames >= b.n + 5 && window.__bilivla.lastFrameId > b.id, `live frames while ${what}`, 10_000, before);
+    const after = await page.evaluate(() => ({ id: window.__bilivla.lastFrameId, n: window.__bilivla.liveFrames }));
+    return { before, after, ms: Date.now() - t0 };
+  };
+  const idleLive = await liveFor("idle");
+  check((await page.evaluate(() => window.__bilivla.focusRadiusPx)) === 44, "the 44-pixel focus region is drawn");
+  say("idle-live", idleLive);
 
   // 2. Stage button → the edge's stage; enable → autonomous.
   await page.click("#stage-entry");
@@ -74,6 +85,7 @@ await runInBrowser(async (browser) => {
   await until(page, () => !document.getElementById("btn-pause").disabled, "Pause enabled");
   await page.click("#btn-pause");
   await edgeIs("paused", "paused");
+  say("paused-live", await liveFor("paused"));
 
   // 6. Losing the console service: Python SIGKILLs it and checks nothing moves; the page must say so.
   errs.setAllow((t) => /WebSocket connection to .* failed|ERR_CONNECTION_REFUSED/.test(t));

@@ -248,7 +248,7 @@ class ServerTimings(_message.Message):
     def __init__(self, server_id: _Optional[str] = ..., queue_s: _Optional[float] = ..., preprocess_s: _Optional[float] = ..., inference_s: _Optional[float] = ..., total_s: _Optional[float] = ..., batch_size: _Optional[int] = ..., prefill_s: _Optional[float] = ..., decode_s: _Optional[float] = ..., forward_passes: _Optional[int] = ..., prompt_tokens: _Optional[int] = ..., generated_tokens: _Optional[int] = ...) -> None: ...
 
 class Observation(_message.Message):
-    __slots__ = ("cart_id", "epoch", "seq", "capture_mono_ns", "stage", "instruction", "jpeg", "width", "height", "joints", "deadline_s")
+    __slots__ = ("cart_id", "epoch", "seq", "capture_mono_ns", "stage", "instruction", "jpeg", "width", "height", "joints", "deadline_s", "frame_id")
     CART_ID_FIELD_NUMBER: _ClassVar[int]
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -260,6 +260,7 @@ class Observation(_message.Message):
     HEIGHT_FIELD_NUMBER: _ClassVar[int]
     JOINTS_FIELD_NUMBER: _ClassVar[int]
     DEADLINE_S_FIELD_NUMBER: _ClassVar[int]
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     cart_id: str
     epoch: int
     seq: int
@@ -271,7 +272,8 @@ class Observation(_message.Message):
     height: int
     joints: JointState
     deadline_s: float
-    def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., capture_mono_ns: _Optional[int] = ..., stage: _Optional[_Union[Stage, str]] = ..., instruction: _Optional[str] = ..., jpeg: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., deadline_s: _Optional[float] = ...) -> None: ...
+    frame_id: int
+    def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., capture_mono_ns: _Optional[int] = ..., stage: _Optional[_Union[Stage, str]] = ..., instruction: _Optional[str] = ..., jpeg: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., deadline_s: _Optional[float] = ..., frame_id: _Optional[int] = ...) -> None: ...
 
 class Decision(_message.Message):
     __slots__ = ("cart_id", "epoch", "seq", "status", "target", "bbox", "action", "model", "timings", "error", "raw_output")
@@ -376,7 +378,7 @@ class EdgeState(_message.Message):
     def __init__(self, cart_id: _Optional[str] = ..., mode: _Optional[_Union[Mode, str]] = ..., stage: _Optional[_Union[Stage, str]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., joints_actual: _Optional[_Union[JointState, _Mapping]] = ..., last_fallback: _Optional[_Union[FallbackReason, str]] = ..., fallback_steps: _Optional[int] = ..., fault: _Optional[str] = ..., server_alive: _Optional[bool] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., state_mono_ns: _Optional[int] = ..., steps: _Optional[int] = ..., joints_actual_known: _Optional[bool] = ..., drives: _Optional[_Iterable[_Union[DriveReport, _Mapping]]] = ...) -> None: ...
 
 class ExecutedDecision(_message.Message):
-    __slots__ = ("cart_id", "epoch", "seq", "decision", "requested_action", "executed_action", "reason", "requested", "sent", "clamped", "mode", "decision_latency_s", "stage", "sent_mono_ns")
+    __slots__ = ("cart_id", "epoch", "seq", "decision", "requested_action", "executed_action", "reason", "requested", "sent", "clamped", "mode", "decision_latency_s", "stage", "sent_mono_ns", "frame_id")
     CART_ID_FIELD_NUMBER: _ClassVar[int]
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -391,6 +393,7 @@ class ExecutedDecision(_message.Message):
     DECISION_LATENCY_S_FIELD_NUMBER: _ClassVar[int]
     STAGE_FIELD_NUMBER: _ClassVar[int]
     SENT_MONO_NS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     cart_id: str
     epoch: int
     seq: int
@@ -405,7 +408,8 @@ class ExecutedDecision(_message.Message):
     decision_latency_s: float
     stage: Stage
     sent_mono_ns: int
-    def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., decision: _Optional[_Union[Decision, _Mapping]] = ..., requested_action: _Optional[_Union[Action, str]] = ..., executed_action: _Optional[_Union[Action, str]] = ..., reason: _Optional[_Union[FallbackReason, str]] = ..., requested: _Optional[_Union[JointState, _Mapping]] = ..., sent: _Optional[_Union[JointState, _Mapping]] = ..., clamped: _Optional[bool] = ..., mode: _Optional[_Union[Mode, str]] = ..., decision_latency_s: _Optional[float] = ..., stage: _Optional[_Union[Stage, str]] = ..., sent_mono_ns: _Optional[int] = ...) -> None: ...
+    frame_id: int
+    def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., decision: _Optional[_Union[Decision, _Mapping]] = ..., requested_action: _Optional[_Union[Action, str]] = ..., executed_action: _Optional[_Union[Action, str]] = ..., reason: _Optional[_Union[FallbackReason, str]] = ..., requested: _Optional[_Union[JointState, _Mapping]] = ..., sent: _Optional[_Union[JointState, _Mapping]] = ..., clamped: _Optional[bool] = ..., mode: _Optional[_Union[Mode, str]] = ..., decision_latency_s: _Optional[float] = ..., stage: _Optional[_Union[Stage, str]] = ..., sent_mono_ns: _Optional[int] = ..., frame_id: _Optional[int] = ...) -> None: ...
 
 class TargetBox(_message.Message):
     __slots__ = ("target", "bbox")
@@ -416,7 +420,7 @@ class TargetBox(_message.Message):
     def __init__(self, target: _Optional[_Union[Target, str]] = ..., bbox: _Optional[_Union[BoundingBox, _Mapping]] = ...) -> None: ...
 
 class SimTruth(_message.Message):
-    __slots__ = ("cart_id", "seq", "wall_contact", "entry_reached", "calculus_discovered", "calculus_centred", "boxes", "joints", "depth_mm")
+    __slots__ = ("cart_id", "seq", "wall_contact", "entry_reached", "calculus_discovered", "calculus_centred", "boxes", "joints", "depth_mm", "frame_id")
     CART_ID_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
     WALL_CONTACT_FIELD_NUMBER: _ClassVar[int]
@@ -426,6 +430,7 @@ class SimTruth(_message.Message):
     BOXES_FIELD_NUMBER: _ClassVar[int]
     JOINTS_FIELD_NUMBER: _ClassVar[int]
     DEPTH_MM_FIELD_NUMBER: _ClassVar[int]
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     cart_id: str
     seq: int
     wall_contact: bool
@@ -435,7 +440,8 @@ class SimTruth(_message.Message):
     boxes: _containers.RepeatedCompositeFieldContainer[TargetBox]
     joints: JointState
     depth_mm: float
-    def __init__(self, cart_id: _Optional[str] = ..., seq: _Optional[int] = ..., wall_contact: _Optional[bool] = ..., entry_reached: _Optional[bool] = ..., calculus_discovered: _Optional[bool] = ..., calculus_centred: _Optional[bool] = ..., boxes: _Optional[_Iterable[_Union[TargetBox, _Mapping]]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., depth_mm: _Optional[float] = ...) -> None: ...
+    frame_id: int
+    def __init__(self, cart_id: _Optional[str] = ..., seq: _Optional[int] = ..., wall_contact: _Optional[bool] = ..., entry_reached: _Optional[bool] = ..., calculus_discovered: _Optional[bool] = ..., calculus_centred: _Optional[bool] = ..., boxes: _Optional[_Iterable[_Union[TargetBox, _Mapping]]] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., depth_mm: _Optional[float] = ..., frame_id: _Optional[int] = ...) -> None: ...
 
 class ModelCommand(_message.Message):
     __slots__ = ("op", "version", "force", "requested_by", "warm_up", "stop")

@@ -1,0 +1,214 @@
+"""``bilivla sim``: the simulated endoscope in a process of its own, reached the way a cart is reached.
+
+It stands where the cart's hardware stands, so that the edge process runs the very code of a real
+cart and imports nothing of ``sim/``:
+
+* the four simulated CiA 402 drives (``sim.drives.SimulatedCart``) on python-can's ``virtual`` bus of
+  this process, served to other processes by the socketcand gateway (``sim.can_gateway``) on
+  ``gateway_host:gateway_port``: the edge joins with ``can.interface = "socketcand"``;
+* the phantom (``sim.phantom``) rendered at the camera rate from the positions those drives report
+  (``sim.camera.SimCamera``) into the shared-memory frame ring ``ring`` (``edge_agent.frame_ring``):
+  the edge reads it with ``camera.source = "shm"``, as it reads the ring ``bilivla capture`` fills
+  from a real capture device;
+* the phantom's ground truth (``SimTruth`` on ``bilivla/sim/<cart>/truth``), for the demo and the
+  evaluation only: the truth of every frame is kept (the last ``TRUTH_FRAMES``) and, for every
+  ExecutedDecision the cart publishes, the truth of the frame that step was decided on
+  (``ExecutedDecision.frame_id``; the newest frame for a command without one, e.g. a pause) goes out
+  with the step's ``seq``, so the demo and the evaluation pair truth and step as before.
+
+``bilivla edge --sim`` starts this as its child (``apps.edge.Simulator``) with ``parent_pid`` set: when
+that edge is gone, however it went (SIGKILL included), this process stops within ``PARENT_POLL_S``.
+The gateway's port opens last, once the ring holds a frame and Zenoh is up: a caller waits for it.
+
+Other phantom settings (issue 17's difficulty, …) are added as fields of ``SimSettings`` and options of
+``bilivla sim``; ``apps.edge.SimOptions.argv`` passes them on.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from edge_agent.camera import Frame
+from edge_agent.config import CameraConfig, CanConfig
+from edge_agent.frame_ring import FrameRingWriter
+from protos import pb
+from services import keys
+from services.config import ZenohConfig
+from services.domain import Joints, Stage
+from services.wire import TARGET_TO_PB, box_to_pb, joints_to_pb
+from services.zenoh_session import open_session
+
+log = logging.getLogger("bilivla.sim")
+
+# Frames whose ground truth is kept for pairing (at 30 FPS: 10 s, far beyond any frame a step may use).
+TRUTH_FRAMES = 300
+# How often the simulator looks whether the edge that started it is still there.
+PARENT_POLL_S = 0.2
+
+
+@dataclass
+class SimSettings:
+    # The cart whose steps the ground truth is published for (bilivla/sim/<cart>/truth).
+    cart_id: str = "cart-1"
+    # Seed of the phantom: anatomy, lighting, appearance.
+    seed: int = 0
+    # The task whose random start pose the drives' zero is placed at.
+    start: Stage = Stage.ENTRY_NAVIGATION
+    # Seed of that start pose; None: ``seed``.
+    start_seed: int | None = None
+    # Name of the shared-memory frame ring the phantom is rendered into.
+    ring: str = "bilivla-sim"
+    fps: float = 30.0
+    width: int = 640
+    height: int = 480
+    # The simulated drives' virtual CAN channel, served over socketcand on gateway_host:gateway_port.
+    can_channel: str = "bilivla-cart"
+    gateway_host: str = "127.0.0.1"
+    gateway_port: int = 29536
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    # Stop when this process (the edge that started the simulator) is gone; 0: run until stopped.
+    parent_pid: int = 0
+
+
+def truth_message(cart_id: str, seq: int, frame_id: int, truth: Any, joints: Joints) -> pb.SimTruth:
+    """The phantom's ground truth ``truth`` (``sim.phantom.GroundTruth``) of frame ``frame_id`` as sent
+    for step ``seq``."""
+    message = pb.SimTruth(
+        cart_id=cart_id,
+        seq=seq,
+        frame_id=frame_id,
+        wall_contact=truth.wall_contact,
+        entry_reached=truth.entry_reached,
+        calculus_discovered=truth.calculus_discovered,
+        calculus_centred=truth.calculus_centred,
+        depth_mm=float(getattr(truth, "depth_mm", 0.0)),
+    )
+    for target, box in truth.boxes.items():
+        if box is not None:
+            message.boxes.add(target=TARGET_TO_PB[target], bbox=box_to_pb(box))
+    message.joints.CopyFrom(joints_to_pb(joints))
+    return message
+
+
+class TruthLog:
+    """The ground truth and drive pose of the last ``size`` frames, by frame id (thread-safe)."""
+
+    def __init__(self, size: int = TRUTH_FRAMES) -> None:
+        self.size = size
+        self._lock = threading.Lock()
+        self._frames: OrderedDict[int, tuple[Any, Joints]] = OrderedDict()
+
+    def add(self, frame_id: int, truth: Any, joints: Joints) -> None:
+        with self._lock:
+            self._frames[frame_id] = (truth, joints)
+            while len(self._frames) > self.size:
+                self._frames.popitem(last=False)
+
+    def get(self, frame_id: int) -> tuple[int, Any, Joints] | None:
+        """(frame id, truth, joints) of ``frame_id``; of the newest frame when it is 0 or no longer kept."""
+        with self._lock:
+            if frame_id in self._frames:
+                truth, joints = self._frames[frame_id]
+                return frame_id, truth, joints
+            if not self._frames:
+                return None
+            newest = next(reversed(self._frames))
+            truth, joints = self._frames[newest]
+            return newest, truth, joints
+
+
+class TruthPublisher:
+    """For every ExecutedDecision of the cart, the ground truth of the frame it was decided on."""
+
+    def __init__(self, session: zenoh.Session, cart_id: str, truths: TruthLog) -> None:
+        self.cart_id = cart_id
+        self.truths = truths
+        self.unmatched = 0  # steps whose frame was no longer kept (the newest frame's truth went out)
+        self._pub = session.declare_publisher(keys.sim_truth(cart_id))
+        self._sub = session.declare_subscriber(keys.executed(cart_id), self._on_executed)
+
+    def _on_executed(self, sample: zenoh.Sample) -> None:
+        executed = pb.ExecutedDecision.FromString(sample.payload.to_bytes())
+        found = self.truths.get(executed.frame_id)
+        if found is None:
+            return
+        frame_id, truth, joints = found
+        if executed.frame_id and frame_id != executed.frame_id:
+            self.unmatched += 1
+            log.warning("step %d was decided on frame %d, no longer kept: sent frame %d's truth", executed.seq,
+                        executed.frame_id, frame_id)  # fmt: skip
+        self._pub.put(truth_message(self.cart_id, executed.seq, frame_id, truth, joints).SerializeToString())
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self._pub.undeclare()
+
+
+def run_sim(settings: SimSettings, stop: threading.Event) -> None:
+    """Run the simulator until ``stop`` is set or the parent process is gone. Raises what its parts
+    raise at start (``FrameRingError``, ``OSError`` for a taken port, ``ZenohConnectError``)."""
+    from sim.camera import SimCamera
+    from sim.can_gateway import SocketcandGateway
+    from sim.drives import SimulatedCart
+    from sim.phantom import Phantom
+
+    closers: list[Any] = []
+    try:
+        ring = FrameRingWriter.create(settings.ring, settings.width, settings.height)
+        closers.append(ring.close)
+        cart = SimulatedCart(CanConfig(interface="virtual", channel=settings.can_channel))
+        cart.start()
+        closers.append(cart.stop)
+        camera_config = CameraConfig(source="sim", fps=settings.fps, width=settings.width, height=settings.height)
+        camera = SimCamera.for_cart(
+            Phantom(settings.seed),
+            cart,
+            camera_config,
+            seed=settings.seed,
+            start=settings.start,
+            start_seed=settings.start_seed,
+        )
+        truths = TruthLog()
+
+        def publish(frame: Frame) -> None:
+            # In the camera thread, right after the render: camera.truth is this frame's.
+            frame_id = ring.write(frame.image, int(frame.captured_mono * 1e9))
+            truth = camera.truth
+            if truth is not None:
+                truths.add(frame_id, truth, camera.pose())
+
+        camera.add_listener(publish)
+        camera.start()
+        closers.append(camera.stop)
+        session = open_session(settings.zenoh)
+        closers.append(session.close)
+        publisher = TruthPublisher(session, settings.cart_id, truths)
+        closers.append(publisher.close)
+        gateway = SocketcandGateway(settings.can_channel, settings.gateway_host, settings.gateway_port)
+        gateway.start()  # last: its port is the sign that the simulator is up
+        closers.append(gateway.stop)
+        log.info(
+            "simulator up (pid %d): phantom seed %d, start %s (seed %s), frames %dx%d at %.0f FPS into ring %r, "
+            "drives on CAN channel %r via socketcand %s:%d",
+            os.getpid(), settings.seed, settings.start.value, settings.start_seed, settings.width, settings.height,
+            settings.fps, settings.ring, settings.can_channel, settings.gateway_host, gateway.port,
+        )  # fmt: skip
+        while not stop.wait(PARENT_POLL_S):
+            if settings.parent_pid and os.getppid() != settings.parent_pid:
+                log.warning("the edge that started the simulator (pid %d) is gone: stopping", settings.parent_pid)
+                break
+            if camera.error is not None:
+                raise RuntimeError(f"the simulated camera stopped: {camera.error}") from camera.error
+    finally:
+        for closer in reversed(closers):
+            try:
+                closer()
+            except Exception:
+                log.exception("while stopping the simulator")

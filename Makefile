@@ -46,8 +46,11 @@ lock-check: setup
 	$(PY) -m pytest -q tests/test_image_locks.py -k the_lock_is_what_the_script_makes
 
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
+## SOAK_S: the 30 Hz soak's stepping time (the issue's target: 600 s on an otherwise idle machine).
+SOAK_S ?= 600
 bench: setup
 	$(PY) bench/loop_latency.py --out artifacts/bench/loop_latency.json
+	$(PY) bench/edge_soak.py --duration $(SOAK_S) --out artifacts/bench/edge_soak.json
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
 	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json

@@ -58,11 +58,11 @@ class DemoOptions:
     edge_args: list[str] = field(default_factory=list)
 
 
-# The simulated drives share the edge's process (and, in CI, two cores with the router, the server and
-# the test runner): each configuration SDO gets 1 s, not 0.3 s. The heartbeat is the cart's own default
-# (100 ms, docs/deploy.md): the cause of the false trips the demo once saw at 50 ms was the master's
-# heartbeat waiting for Python's interpreter lock behind a descheduled thread, and the edge process now
-# runs every thread at a real-time priority (services/realtime.py).
+# Each configuration SDO of the simulated drives gets 1 s, not a cart's 0.3 s: the drives run in the
+# simulator's own process (`bilivla sim`), but on two cores shared with the router, the server, the
+# simulator's renderer and (in CI) the test runner. The heartbeat is the cart's own default (100 ms,
+# docs/deploy.md): the edge process runs every thread at a real-time priority (services/realtime.py).
+# bench/edge_soak.py measures a cart's defaults.
 SIM_CAN_ARGS = ["--set", "can.sdo_timeout_s=1.0"]
 
 

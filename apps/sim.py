@@ -51,6 +51,11 @@ log = logging.getLogger("bilivla.sim")
 TRUTH_FRAMES = 300
 # How often the simulator looks whether the edge that started it is still there.
 PARENT_POLL_S = 0.2
+# The drives' motion thread: 200 Hz rather than SimulatedCart's 1 kHz default (as bench/loop_latency.py
+# runs it): a Python thread waking a thousand times a second takes the GIL from the renderer and the CAN
+# gateway of this process; 5 ms of motion resolution is far below a frame, and the heartbeat watch
+# (150 ms at a cart's defaults) is checked in the same thread.
+MOTION_PERIOD_S = 0.005
 
 
 @dataclass
@@ -163,7 +168,8 @@ def run_sim(settings: SimSettings, stop: threading.Event) -> None:
     try:
         ring = FrameRingWriter.create(settings.ring, settings.width, settings.height)
         closers.append(ring.close)
-        cart = SimulatedCart(CanConfig(interface="virtual", channel=settings.can_channel))
+        can = CanConfig(interface="virtual", channel=settings.can_channel)
+        cart = SimulatedCart(can, step_period_s=MOTION_PERIOD_S)
         cart.start()
         closers.append(cart.stop)
         camera_config = CameraConfig(source="sim", fps=settings.fps, width=settings.width, height=settings.height)

@@ -51,10 +51,10 @@ PLAYWRIGHT_CORE = Path(
 )
 TARGET_MS = 100.0
 
-# The simulated camera renders in the edge's process, which shares two cores with the router, the
-# server, the console, Chromium and (in CI) the test runner: it renders 15 frames a second instead of
-# 30 and a frame counts as stale after 0.5 s instead of 0.2 s, so that the console is tested, not the
-# machine's load (a real cart's camera is its own hardware).
+# The simulated camera renders in the simulator's process, which shares two cores with the edge, the
+# router, the server, the console, Chromium and (in CI) the test runner: it renders 15 frames a second
+# instead of 30 and a frame counts as stale after 0.5 s instead of 0.2 s, so that the console is
+# tested, not the machine's load (a real cart's camera is its own hardware).
 SIM_LOAD_ARGS = ["--set", "camera.fps=15", "--set", "camera.max_frame_age_s=0.5"]
 
 

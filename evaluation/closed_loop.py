@@ -408,7 +408,7 @@ def _run_trial(
             "decision_deadline_s": plan.deadline_s,
             # Every trial is flight-recorded like any run, beside the evaluation's logs.
             "recorder.directory": str(logs.parent / "recordings"),
-            # As apps.demo.SIM_CAN_ARGS: drives and master share one loaded Python process.
+            # As apps.demo.SIM_CAN_ARGS: margins for a loaded host (the simulator is the edge's child process).
             "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
             **plan.edge_overrides,

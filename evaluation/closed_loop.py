@@ -33,8 +33,8 @@ executed). The trial ends on the first of:
 * no executed step for ``stall_timeout_s``, the edge process exiting, or ``trial_timeout_s`` in all
   (failure, ``end_reason`` says which).
 
-Steps: a ground-truth sample is published with each command, so it shows the view that step was
-decided on; a success is seen on the frame after the motion that achieved it, and ``steps`` counts
+Steps: the simulator publishes a ground-truth sample for each command, of the frame that step was
+decided on (``frame_id``); a success is seen on the frame after the motion that achieved it, and ``steps`` counts
 that step too (as ``apps.demo`` does). The steps after it, before the pause lands, are not counted.
 
 A trial whose edge does not come up is a failure too (``infrastructure=True``, so the report can say
@@ -455,9 +455,10 @@ class SuccessJudge:
     """The paper's criterion (``sim.success.stage_succeeded``) on the ground truth, as it arrives.
 
     A ground-truth sample and the ExecutedDecision of the same edge step carry the same ``seq``; the
-    truth is published just before its command. Calculus localisation needs the model's ``stop``: it
-    is taken from the model step with the sample's ``seq``, so a stop counts only on a frame where
-    the calculus was centred and close, whichever of the two messages arrives first.
+    simulator publishes the truth (of the step's frame) when it sees the command. Calculus localisation
+    needs the model's ``stop``: it is taken from the model step with the sample's ``seq``, so a stop
+    counts only on a frame where the calculus was centred and close, whichever of the two messages
+    arrives first.
     """
 
     def __init__(self, stage: Stage) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -65,6 +66,12 @@ def test_ctrl_c_leaves_nothing_running(tmp_path: Path) -> None:
     assert any("stage: entry navigation" in line for line in seen), "".join(seen)
     pids = [int(line.split()[1]) for line in pids_file.read_text().splitlines()]
     assert len(pids) == 3 and all(process_alive(p) for p in pids)
+    # The edge's own child, the simulator (bilivla sim), is left to the edge to stop.
+    (sim_pid,) = [
+        int(p) for p in re.findall(r"simulator started \(pid (\d+)\)", (tmp_path / "logs" / "edge.log").read_text())
+    ]
+    pids.append(sim_pid)
+    assert process_alive(sim_pid)
     demo.send_signal(signal.SIGINT)
     demo.wait(timeout=30)
     end = time.monotonic() + 15

@@ -214,3 +214,41 @@ def test_shm_camera_config_errors(ring_name: str) -> None:
             ShmCamera(ring_name, 640, 480, 30.0).start()
     finally:
         writer.close()
+
+
+@pytest.mark.timeout(90)
+def test_bilivla_capture_fills_the_ring_the_edge_reads(ring_name: str, tmp_path: Path) -> None:
+    """The real-capture twin: an OpenCV capture source (a video file here, as no camera is attached)
+    → ``bilivla capture`` → the ring → the edge's ``shm`` camera; a stopped capture is a stale camera."""
+    import cv2
+
+    video = tmp_path / "scope.avi"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
+    for i in range(20):
+        out.write(np.full((480, 640, 3), 10 * i, np.uint8))
+    out.release()
+    capture = subprocess.Popen(
+        [sys.executable, "-m", "apps.cli", "capture", "--file", str(video), "--ring", ring_name],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    camera = ShmCamera(ring_name, 640, 480, 30.0)
+    try:
+        wait_for(lambda: Path(f"/dev/shm/{ring_name}").exists() or capture.poll() is not None, 30, "the ring")
+        assert capture.poll() is None, capture.communicate()[0]
+        camera.start()
+        first = camera.wait_first_frame(10)
+        wait_for(lambda: camera.read_latest(1.0).index >= first.index + 30, 10, "the file looping into the ring")
+        assert camera.read_latest(0.5).image.shape == (480, 640, 3)
+        capture.send_signal(signal.SIGINT)
+        assert capture.wait(10) == 0
+        time.sleep(0.4)
+        with pytest.raises(CameraStaleError, match="has exited"):
+            camera.read_latest(0.2)
+    finally:
+        camera.stop()
+        if capture.poll() is None:
+            capture.kill()
+        capture.wait(10)

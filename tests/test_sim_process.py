@@ -181,14 +181,17 @@ def test_a_killed_simulator_latches_a_fault_and_nothing_moves(sim_cart: SimCart)
     state = sim_cart.link.wait_for(lambda s: s.mode == pb.MODE_FAULT, 10)
     assert state is not None, "no latched fault after the simulator was killed"
     assert "camera" in state.fault or "drive" in state.fault, state.fault
-    # Nothing moved after the simulator's frames stopped: no command after the kill is a move (one
-    # step already past its frame when the kill landed may still go out, to drives that are gone).
+    # Nothing is commanded to move once the fault is latched; before it, at most the steps that were in
+    # flight when the kill landed (their set-points went to a socket that was closing: the refusal is
+    # what latched the drive fault; ExecutedDecision reports the command, not the bus's refusal).
     time.sleep(1.0)
     with sim_cart.watch.lock:
         later = [e for e in sim_cart.watch.executed if e.sent_mono_ns > killed_ns]
+    latched = next(i for i, e in enumerate(later) if e.mode == pb.MODE_FAULT)
     moves = [e for e in later if e.executed_action != pb.ACTION_UNSPECIFIED]
-    assert len(moves) <= 1, moves
-    assert later and later[-1].mode == pb.MODE_FAULT
+    assert not [e for e in later[latched:] if e.executed_action != pb.ACTION_UNSPECIFIED], later[latched:]
+    assert len(moves) <= 2, moves
+    assert later[-1].mode == pb.MODE_FAULT
     # Counted and logged.
     counted = sim_cart.metric("bilivla_edge_fallback_total", reason="camera_stale") + sim_cart.metric(
         "bilivla_edge_fallback_total", reason="drive_fault"

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import zenoh
 from websockets.exceptions import InvalidStatus
@@ -31,6 +32,7 @@ from apps.console import ConsoleSettings, frame_message, parse_command, run_cons
 from bench.console_estop import ConsoleStack, NodeScript, browser_missing
 from protos import pb
 from services import keys
+from services.codec import encode_jpeg
 from services.domain import ControlCommand, Stage
 from services.processes import free_port, wait_port
 from services.wire import PreviewTag
@@ -87,6 +89,8 @@ class FakeEdge:
         self.cart_id = cart_id
         self.publishing = threading.Event()
         self.publishing.set()
+        self.mode = pb.MODE_PAUSED
+        self.camera_on = threading.Event()
         self._stop = threading.Event()
         self._token = session.liveliness().declare_token(keys.alive_cart(cart_id))
         self._state = session.declare_publisher(keys.state(cart_id))
@@ -104,9 +108,14 @@ class FakeEdge:
         self._thread.start()
 
     def _run(self) -> None:
-        while not self._stop.wait(0.1):
-            if self.publishing.is_set():
-                state = pb.EdgeState(cart_id=self.cart_id, mode=pb.MODE_PAUSED, stage=pb.STAGE_LUMEN_TRAVERSAL)
+        frame_id = 0
+        while not self._stop.wait(1 / 15):
+            frame_id += 1
+            if self.camera_on.is_set():  # a live camera: a new picture every frame
+                image = np.full((480, 640, 3), (frame_id * 7) % 256, np.uint8)
+                self.frame(frame_id, encode_jpeg(image, 70))
+            if self.publishing.is_set() and frame_id % 2 == 0:
+                state = pb.EdgeState(cart_id=self.cart_id, mode=self.mode, stage=pb.STAGE_LUMEN_TRAVERSAL)
                 self._state.put(state.SerializeToString())
 
     def frame(self, frame_id: int, jpeg: bytes, seq: int | None = None) -> None:
@@ -234,6 +243,42 @@ def browser_ready() -> None:
     missing = browser_missing()
     if missing:
         pytest.fail(f"the console's browser test cannot run: {missing}")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@pytest.mark.usefixtures("browser_ready")
+def test_live_view_in_chromium_while_idle_and_paused(console_service: tuple[str, FakeEdge], tmp_path: Path) -> None:
+    """The page against the console service and a fake edge on the wire (no simulator, so the page is
+    tested, not the host's load): frames keep coming while idle and while paused, the focus region is
+    drawn, and a step's decision is shown with its own frame."""
+    host, edge = console_service
+    edge.mode = pb.MODE_IDLE
+    edge.camera_on.set()
+    script = NodeScript(
+        ROOT / "tests" / "console" / "live_view.mjs", {"CONSOLE_URL": f"http://{host}/"}, tmp_path / "node.log"
+    )
+    try:
+        script.wait_for("pause", 60)
+        edge.mode = pb.MODE_PAUSED
+        script.reply("ok")
+        script.wait_for("step", 30)
+        edge.frame(500, encode_jpeg(np.zeros((480, 640, 3), np.uint8), 70), seq=5)
+        executed = pb.ExecutedDecision(cart_id=edge.cart_id, seq=5, frame_id=500, decision_latency_s=0.01)
+        executed.decision.CopyFrom(pb.Decision(seq=5, action=pb.ACTION_FORWARD, target=pb.TARGET_PAPILLA))
+        edge.session.put(keys.executed(edge.cart_id), executed.SerializeToString())
+        script.reply("ok")
+        while (event := script.next(30))["event"] not in ("result", "failed", "exit"):
+            pass
+    finally:
+        code = script.close()
+    events = {e["event"]: e for e in script.seen}
+    assert event["event"] == "result" and code == 0 and event["errors"] == [], (event, script.seen[-4:])
+    for name in ("idle-live", "paused-live"):
+        live = events[name]
+        assert live["after"]["n"] >= live["before"]["n"] + 5 and live["after"]["id"] > live["before"]["id"], live
+    assert events["focus"]["radius"] == 44
+    assert events["step"]["info"].startswith("step #5 on frame #500"), events["step"]
 
 
 def _status_cli(stack: ConsoleStack) -> subprocess.CompletedProcess[str]:

@@ -2,11 +2,9 @@
 // (tests/test_console.py): camera frames keep arriving while the edge is idle and while it is paused,
 // the 44-pixel focus region is drawn, and a step's overlay is drawn only on that step's own frame.
 // Env: CONSOLE_URL. Speaks lib.mjs's protocol ("wait" events where Python changes the fake edge's mode).
-import { ask, done, launch, say, until, watchErrors } from "./lib.mjs";
+import { ask, runInBrowser, say, until, watchErrors } from "./lib.mjs";
 
-let code = 0;
-const browser = await launch();
-try {
+await runInBrowser(async (browser) => {
   const page = await browser.newPage({ viewport: { width: 1400, height: 980 } });
   const errs = watchErrors(page);
   const liveFor = async (mode) => {
@@ -27,11 +25,5 @@ try {
     "step 5's frame and decision", 15_000);
   say("step", { info: await page.textContent("#decision-info") });
   say("result", { errors: errs.errors });
-  if (errs.errors.length) code = 1;
-} catch (err) {
-  say("failed", { error: String(err && err.stack ? err.stack : err) });
-  code = 1;
-} finally {
-  await browser.close();
-}
-done(code);
+  return errs.errors.length ? 1 : 0;
+});

@@ -187,6 +187,8 @@ def test_a_killed_simulator_latches_a_fault_and_nothing_moves(sim_cart: SimCart)
     time.sleep(1.0)
     with sim_cart.watch.lock:
         later = [e for e in sim_cart.watch.executed if e.sent_mono_ns > killed_ns]
+    # In the order the edge sent them (a step's ExecutedDecision may be published after the fault's).
+    later.sort(key=lambda e: e.sent_mono_ns)
     latched = next(i for i, e in enumerate(later) if e.mode == pb.MODE_FAULT)
     moves = [e for e in later if e.executed_action != pb.ACTION_UNSPECIFIED]
     assert not [e for e in later[latched:] if e.executed_action != pb.ACTION_UNSPECIFIED], later[latched:]

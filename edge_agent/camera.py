@@ -234,9 +234,11 @@ class ShmCamera(CameraSource):
         fps: float,
         poll_period_s: float = 0.002,
         reattach_after_s: float = 0.5,
+        attach_timeout_s: float = 2.0,
     ) -> None:
         super().__init__(fps)
         self.ring = ring
+        self.attach_timeout_s = attach_timeout_s
         self.width, self.height = width, height
         self.poll_period_s = poll_period_s
         self.reattach_after_s = reattach_after_s
@@ -261,7 +263,17 @@ class ShmCamera(CameraSource):
         return reader
 
     def _open(self) -> None:
-        self._reader = self._attach()
+        # The writer may be starting beside the edge (a cart starts both services at once): its ring may
+        # not exist or not be initialised for a moment. Past attach_timeout_s the error stands.
+        end = time.monotonic() + self.attach_timeout_s
+        while True:
+            try:
+                self._reader = self._attach()
+                break
+            except CameraUnavailableError:
+                if time.monotonic() >= end:
+                    raise
+                time.sleep(0.05)
         self._last_new = self._last_look = time.monotonic()
 
     def _grab(self) -> np.ndarray | None:  # frames come with their own stamps: see _next_frame

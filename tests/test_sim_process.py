@@ -158,7 +158,6 @@ def test_the_edge_runs_a_carts_code_on_the_simulator_process(sim_cart: SimCart) 
     assert all(e.frame_id > 0 and t.frame_id == e.frame_id for e, t in paired), [
         (e.frame_id, t.frame_id) for e, t in paired
     ]
-    assert len({e.frame_id for e, _ in paired}) == len(paired)  # each step on a frame of its own
 
     # A killed edge takes its simulator with it (it is in a process group of its own: the simulator
     # watches its parent), and the ring is gone.

@@ -51,7 +51,8 @@ await runInBrowser(async (browser) => {
   await until(page, () => ["autonomous", "fallback"].includes(window.__bilivla.status.state?.mode), "autonomy");
 
   // 3. The live view updates: two frames, different pixels, each with its own decision's overlay.
-  await until(page, () => window.__bilivla.frames >= 1, "a first frame", 10_000);
+  // frames counts the live view's too: wait for a step's frame (its seq set).
+  await until(page, () => window.__bilivla.lastFrameSeq !== null, "a first step's frame", 10_000);
   const first = { seq: await page.evaluate(() => window.__bilivla.lastFrameSeq), hash: await canvasHash() };
   await until(page, (s) => window.__bilivla.lastFrameSeq > s + 1, "two more frames", 10_000, first.seq);
   await until(page, () => {

@@ -56,6 +56,8 @@ from sim.success import stage_succeeded  # noqa: E402
 STAGES = (Stage.ENTRY_NAVIGATION, Stage.LUMEN_TRAVERSAL, Stage.CALCULUS_LOCALISATION)
 MISS_TARGET = 0.001  # request failures per model step
 DEMO_SEEDS = (11, 12, 13)
+# The processes whose CPU time over the stepping windows is reported ("sim": the edge's simulator child).
+PROCESSES = ("edge", "sim", "server", "router")
 
 
 def cpu_seconds(pid: int) -> float:
@@ -109,7 +111,9 @@ class Episode:
     """One fresh ``bilivla edge --sim`` at a new start pose (re-placing the scope), with its own cart id
     (so no state of the one before is read for it), watched until it ends."""
 
-    def __init__(self, procs: ProcessGroup, session: zenoh.Session, args: list[str], logs: Path, n: int) -> None:
+    def __init__(
+        self, procs: ProcessGroup, session: zenoh.Session, args: list[str], logs: Path, n: int, others: dict[str, int]
+    ) -> None:
         self.procs, self.name, self.logs = procs, f"edge-{n}", logs
         self.cart = f"soak-{uuid.uuid4().hex[:6]}-{n}"
         self.link = CartLink(session, self.cart, operator_id="soak")
@@ -118,14 +122,14 @@ class Episode:
         if not self.link.wait_alive(90) or self.link.wait_for(lambda s: s.server_alive, 60) is None:
             raise RuntimeError(f"episode {n}: the edge did not come up: see {logs / self.name}.log")
         found = re.findall(r"simulator started \(pid (\d+)\)", (logs / f"{self.name}.log").read_text())
-        self.pids = {"edge": edge.pid, "sim": int(found[0])}
+        self.pids = {"edge": edge.pid, "sim": int(found[0]), **others}
         self.link.send_stage(STAGES[0])
         self.link.wait_for(lambda s: s.stage == STAGE_TO_PB[STAGES[0]], 10)
         self.cpu_at = {k: cpu_seconds(pid) for k, pid in self.pids.items()}
         self.link.send_control(ControlCommand.ENABLE, f"soak episode {n}")
 
     def close(self) -> dict[str, float]:
-        """Stop the edge (its simulator with it); the CPU seconds each spent since the enable."""
+        """Stop the edge (its simulator with it); the CPU seconds each process spent since the enable."""
         cpu = {k: cpu_seconds(pid) - self.cpu_at[k] for k, pid in self.pids.items()}
         self.procs.stop(self.name)
         self.watch.close()
@@ -157,12 +161,12 @@ def soak(
     failures: Counter[str] = Counter()
     fallbacks: Counter[str] = Counter()
     latencies: list[float] = []
-    cpu = {"edge": 0.0, "sim": 0.0}
+    cpu = dict.fromkeys(PROCESSES, 0.0)
     window, steps, episodes = 0.0, 0, 0
     with ProcessGroup(logs) as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(port, 30, router)
-        procs.start("server", ["serve", "--connect", endpoint, "--server-id", f"soak-{uuid.uuid4().hex[:6]}"])
+        server = procs.start("server", ["serve", "--connect", endpoint, "--server-id", f"soak-{uuid.uuid4().hex[:6]}"])
         edge_args = ["edge", "--sim", "--sim-seed", str(seed), "--connect", endpoint]
         edge_args += ["--step-hz", str(step_hz), "--deadline", str(deadline), "--metrics-port", "0"]
         edge_args += ["--set", f"recorder.directory={out / 'soak-recordings'}", *(SIM_CAN_ARGS if margins else [])]
@@ -170,7 +174,8 @@ def soak(
         try:
             while window < duration_s and episodes < max_episodes:
                 episodes += 1
-                episode = Episode(procs, session, edge_args, logs, episodes)
+                others = {"server": server.pid, "router": router.pid}
+                episode = Episode(procs, session, edge_args, logs, episodes, others)
                 watch, link = episode.watch, episode.link
                 began, stage_index, stage_began = time.monotonic(), 0, 0
                 try:
@@ -216,10 +221,8 @@ def soak(
         "fallbacks": dict(fallbacks),
         "latched_faults": dict(faults),
         "decision_latency": summary_ms(latencies),
-        "edge_cpu_ms_per_step": round(1000 * cpu["edge"] / steps, 3) if steps else None,
-        "sim_cpu_ms_per_step": round(1000 * cpu["sim"] / steps, 3) if steps else None,
-        "edge_cpu_share": round(cpu["edge"] / window, 3) if window else None,
-        "sim_cpu_share": round(cpu["sim"] / window, 3) if window else None,
+        **{f"{k}_cpu_ms_per_step": round(1000 * v / steps, 3) if steps else None for k, v in cpu.items()},
+        **{f"{k}_cpu_share": round(v / window, 3) if window else None for k, v in cpu.items()},
         "met": bool(steps) and failed / steps < MISS_TARGET and not blocking,
     }
 
@@ -286,10 +289,11 @@ def main() -> None:
     print(f"  episodes {result['episodes']}; latched faults {result['latched_faults'] or 'none'}")
     print(f"  fallbacks {result['fallbacks'] or 'none'}")
     print(f"  decision latency p50 {lat['p50_ms']} ms, p99 {lat['p99_ms']} ms, max {lat['max_ms']} ms")
-    print(
-        f"  CPU per step: edge {result['edge_cpu_ms_per_step']} ms ({100 * result['edge_cpu_share']:.0f} % of a core), "
-        f"simulator {result['sim_cpu_ms_per_step']} ms ({100 * result['sim_cpu_share']:.0f} % of a core)"
+    shares = ", ".join(
+        f"{k} {result[f'{k}_cpu_ms_per_step']} ms ({100 * (result[f'{k}_cpu_share'] or 0):.0f} % of a core)"
+        for k in PROCESSES
     )
+    print(f"  CPU per step: {shares}")
     print(f"  {'MET' if result['met'] else 'NOT MET'}: < 0.1 % misses, no infrastructure or timing fault")
     for d in demos:
         print(

@@ -64,6 +64,11 @@ class DemoOptions:
 # docs/deploy.md): the edge process runs every thread at a real-time priority (services/realtime.py).
 # bench/edge_soak.py measures a cart's defaults.
 SIM_CAN_ARGS = ["--set", "can.sdo_timeout_s=1.0"]
+# Frames may be 0.5 s old instead of a cart's 0.2 s: the simulator's renderer (10-14 ms a frame on an idle
+# core) is a process competing for those two cores too, and at load 9 a frame took 95 ms at p50 and the
+# demo's entry stage latched "camera stale: newest frame is 219 ms old" after 4 steps at 5 Hz (as
+# tests/sim_harness.py and test_sim_process.py allow 0.5 s).
+SIM_CAMERA_ARGS = ["--set", "camera.max_frame_age_s=0.5"]
 
 
 class _Watcher:
@@ -164,6 +169,7 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
                 "--set",
                 f"recorder.directory={options.out / 'recordings'}",  # the flight recorder's MCAP files
                 *SIM_CAN_ARGS,
+                *SIM_CAMERA_ARGS,
                 *options.edge_args,
             ],
         )

@@ -3,8 +3,8 @@
 1. **Soak**: a Zenoh router, the model server (reference backend) and ``bilivla edge --sim`` (which starts
    ``bilivla sim``: the edge process runs a cart's code, the phantom and the drives run in the
    simulator's) as processes on loopback, with a real cart's CAN defaults (50 ms heartbeat, 0.3 s per
-   configuration SDO) and frame-age limit (0.2 s) unless ``--sim-can-margins``. This process acts as
-   the operator, in back-to-back episodes: each a fresh edge (a new start pose, as when the scope is
+   configuration SDO) and frame-age limit (0.2 s) unless ``--sim-can-margins`` (the demo's). This
+   process acts as the operator, in back-to-back episodes: each a fresh edge (a new start pose, as when the scope is
    re-placed) through the three stages (the next one on the stage's success judged on the
    simulator's ground truth, or after ``--stage-steps`` model steps), ended by the last stage or a
    latched fault; the clock runs only while the cart steps. It prints and writes: model steps,
@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 import zenoh  # noqa: E402
 
-from apps.demo import SIM_CAN_ARGS, DemoOptions, run_demo  # noqa: E402
+from apps.demo import SIM_CAMERA_ARGS, SIM_CAN_ARGS, DemoOptions, run_demo  # noqa: E402
 from bench.stats import summary_ms  # noqa: E402
 from protos import pb  # noqa: E402
 from services import keys  # noqa: E402
@@ -169,7 +169,11 @@ def soak(
         server = procs.start("server", ["serve", "--connect", endpoint, "--server-id", f"soak-{uuid.uuid4().hex[:6]}"])
         edge_args = ["edge", "--sim", "--sim-seed", str(seed), "--connect", endpoint]
         edge_args += ["--step-hz", str(step_hz), "--deadline", str(deadline), "--metrics-port", "0"]
-        edge_args += ["--set", f"recorder.directory={out / 'soak-recordings'}", *(SIM_CAN_ARGS if margins else [])]
+        edge_args += [
+            "--set",
+            f"recorder.directory={out / 'soak-recordings'}",
+            *((SIM_CAN_ARGS + SIM_CAMERA_ARGS) if margins else []),
+        ]
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         try:
             while window < duration_s and episodes < max_episodes:
@@ -255,7 +259,9 @@ def main() -> None:
     parser.add_argument(
         "--max-episodes", type=int, default=100, help="Stop after this many episodes (a host too loaded to step)."
     )
-    parser.add_argument("--sim-can-margins", action="store_true", help="The demo's 100 ms heartbeat and 1 s SDOs.")
+    parser.add_argument(
+        "--sim-can-margins", action="store_true", help="The demo's 100 ms heartbeat, 1 s SDOs and 0.5 s frame age."
+    )
     parser.add_argument("--demo-seeds", default=",".join(map(str, DEMO_SEEDS)), help="Comma-separated; empty: skip.")
     parser.add_argument("--out", type=Path, default=ROOT / "artifacts" / "bench" / "edge_soak.json")
     args = parser.parse_args()

@@ -272,3 +272,5 @@ def _run_edge_session(config: EdgeConfig, session: zenoh.Session, stop: threadin
             http.shutdown()
         if process is not None:
             process.close()
+            # Again on the way out: nothing of the run (steps, faults, stopping) imported more.
+            log.info("edge packages loaded at exit: %s", ", ".join(loaded_packages()))

@@ -200,5 +200,8 @@ def test_a_killed_simulator_latches_a_fault_and_nothing_moves(sim_cart: SimCart)
     assert counted >= 1
     log = sim_cart.log.read_text()
     assert "camera stale" in log or "drives refused" in log or "drive fault" in log.lower()
-    # The edge itself stays up (an operator sees the fault), and stops cleanly.
+    # The edge itself stays up (an operator sees the fault), and stops cleanly; over the whole run
+    # (steps, the fault, the stop) it imported nothing of sim/ either.
     assert sim_cart.procs.stop("edge") == 0
+    (loaded,) = re.findall(r"edge packages loaded at exit: ([\w, ]+)$", sim_cart.log.read_text(), re.M)
+    assert "edge_agent" in loaded.split(", ") and "sim" not in loaded.split(", "), loaded

@@ -151,7 +151,14 @@ def fault_kind(state: pb.EdgeState) -> str:
 
 
 def soak(
-    duration_s: float, step_hz: float, stage_steps: int, margins: bool, out: Path, seed: int, max_episodes: int
+    duration_s: float,
+    step_hz: float,
+    stage_steps: int,
+    margins: bool,
+    out: Path,
+    seed: int,
+    max_episodes: int,
+    max_wall_s: float,
 ) -> dict[str, Any]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -163,6 +170,7 @@ def soak(
     latencies: list[float] = []
     cpu = dict.fromkeys(PROCESSES, 0.0)
     window, steps, episodes = 0.0, 0, 0
+    started = time.monotonic()
     with ProcessGroup(logs) as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(port, 30, router)
@@ -176,7 +184,7 @@ def soak(
         ]
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         try:
-            while window < duration_s and episodes < max_episodes:
+            while window < duration_s and episodes < max_episodes and time.monotonic() - started < max_wall_s:
                 episodes += 1
                 others = {"server": server.pid, "router": router.pid}
                 episode = Episode(procs, session, edge_args, logs, episodes, others)
@@ -213,6 +221,12 @@ def soak(
     blocking = {k: v for k, v in faults.items() if not k.startswith("policy")}
     return {
         "duration_s": round(window, 1),
+        "wall_s": round(time.monotonic() - started, 1),
+        "stopped_by": "duration"
+        if window >= duration_s
+        else "max_episodes"
+        if episodes >= max_episodes
+        else "max_wall",
         "episodes": episodes,
         "step_hz": step_hz,
         "deadline_s": deadline,
@@ -260,6 +274,9 @@ def main() -> None:
         "--max-episodes", type=int, default=100, help="Stop after this many episodes (a host too loaded to step)."
     )
     parser.add_argument(
+        "--max-wall", type=float, default=3600.0, help="Start no episode after this many seconds (a loaded host)."
+    )
+    parser.add_argument(
         "--sim-can-margins", action="store_true", help="The demo's 100 ms heartbeat, 1 s SDOs and 0.5 s frame age."
     )
     parser.add_argument("--demo-seeds", default=",".join(map(str, DEMO_SEEDS)), help="Comma-separated; empty: skip.")
@@ -270,7 +287,9 @@ def main() -> None:
     load_before = os.getloadavg()
     print(f"edge soak: {args.duration:.0f} s at {args.step_hz:g} Hz (load average {load_before[0]:.2f})", flush=True)
     margins = args.sim_can_margins
-    result = soak(args.duration, args.step_hz, args.stage_steps, margins, work, args.seed, args.max_episodes)
+    result = soak(
+        args.duration, args.step_hz, args.stage_steps, margins, work, args.seed, args.max_episodes, args.max_wall
+    )
     seeds = tuple(int(s) for s in args.demo_seeds.split(",") if s.strip())
     demos = demo_runs(seeds, args.step_hz, work) if seeds else []
     load_after = os.getloadavg()
@@ -292,7 +311,10 @@ def main() -> None:
         f"{'-' if rate is None else f'{100 * rate:.3f}'} % (target < {100 * MISS_TARGET:.1f} %) "
         f"{result['request_failures']}"
     )
-    print(f"  episodes {result['episodes']}; latched faults {result['latched_faults'] or 'none'}")
+    print(
+        f"  episodes {result['episodes']} in {result['wall_s']} s (stopped by {result['stopped_by']}); "
+        f"latched faults {result['latched_faults'] or 'none'}"
+    )
     print(f"  fallbacks {result['fallbacks'] or 'none'}")
     print(f"  decision latency p50 {lat['p50_ms']} ms, p99 {lat['p99_ms']} ms, max {lat['max_ms']} ms")
     shares = ", ".join(

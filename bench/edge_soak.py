@@ -107,6 +107,11 @@ class SoakWatch:
             sub.undeclare()
 
 
+class EpisodeStartError(RuntimeError):
+    """The edge of an episode did not come up (e.g. a drive's configuration SDO timed out): counted as
+    an infrastructure fault of the run, which goes on with the next episode."""
+
+
 class Episode:
     """One fresh ``bilivla edge --sim`` at a new start pose (re-placing the scope), with its own cart id
     (so no state of the one before is read for it), watched until it ends."""
@@ -120,7 +125,11 @@ class Episode:
         self.watch = SoakWatch(session, self.cart)
         edge = procs.start(self.name, [*args, "--cart-id", self.cart, "--sim-start-seed", str(1000 + n)])
         if not self.link.wait_alive(90) or self.link.wait_for(lambda s: s.server_alive, 60) is None:
-            raise RuntimeError(f"episode {n}: the edge did not come up: see {logs / self.name}.log")
+            self.procs.stop(self.name)
+            self.watch.close()
+            self.link.close()
+            log = (logs / f"{self.name}.log").read_text().strip().splitlines()
+            raise EpisodeStartError(f"episode {n}: the edge did not come up: {log[-1] if log else 'no log'}")
         found = re.findall(r"simulator started \(pid (\d+)\)", (logs / f"{self.name}.log").read_text())
         self.pids = {"edge": edge.pid, "sim": int(found[0]), **others}
         self.link.send_stage(STAGES[0])
@@ -187,7 +196,12 @@ def soak(
             while window < duration_s and episodes < max_episodes and time.monotonic() - started < max_wall_s:
                 episodes += 1
                 others = {"server": server.pid, "router": router.pid}
-                episode = Episode(procs, session, edge_args, logs, episodes, others)
+                try:
+                    episode = Episode(procs, session, edge_args, logs, episodes, others)
+                except EpisodeStartError as exc:
+                    faults["infrastructure: the edge did not start"] += 1
+                    print(f"  {exc}", flush=True)
+                    continue
                 watch, link = episode.watch, episode.link
                 began, stage_index, stage_began = time.monotonic(), 0, 0
                 try:

@@ -2,7 +2,7 @@
 
 1. **Soak**: a Zenoh router, the model server (reference backend) and ``bilivla edge --sim`` (which starts
    ``bilivla sim``: the edge process runs a cart's code, the phantom and the drives run in the
-   simulator's) as processes on loopback, with a real cart's CAN defaults (50 ms heartbeat, 0.3 s per
+   simulator's) as processes on loopback, with a real cart's CAN defaults (100 ms heartbeat, 0.3 s per
    configuration SDO) and frame-age limit (0.2 s) unless ``--sim-can-margins`` (the demo's). This
    process acts as the operator, in back-to-back episodes: each a fresh edge (a new start pose, as when the scope is
    re-placed) through the three stages (the next one on the stage's success judged on the
@@ -290,9 +290,7 @@ def main() -> None:
     parser.add_argument(
         "--max-wall", type=float, default=3600.0, help="Start no episode after this many seconds (a loaded host)."
     )
-    parser.add_argument(
-        "--sim-can-margins", action="store_true", help="The demo's 100 ms heartbeat, 1 s SDOs and 0.5 s frame age."
-    )
+    parser.add_argument("--sim-can-margins", action="store_true", help="The demo's 1 s SDOs and 0.5 s frame age.")
     parser.add_argument("--demo-seeds", default=",".join(map(str, DEMO_SEEDS)), help="Comma-separated; empty: skip.")
     parser.add_argument("--out", type=Path, default=ROOT / "artifacts" / "bench" / "edge_soak.json")
     args = parser.parse_args()

@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 	@scripts/install-prometheus.sh
 	@scripts/install-browser.sh
+	@scripts/install-tokenizers.sh
 
 ## The closed loop on the simulated phantom: router, model server and edge agent on loopback.
 demo: setup
@@ -54,6 +55,7 @@ bench: setup
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
 	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json
+	$(PY) bench/grammar_mask.py --out artifacts/bench/grammar_mask.json
 	$(PY) -m bench.train_learning --out artifacts/bench/train_learning.json
 	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
 	$(PY) bench/recorder_fsync.py --out artifacts/bench/recorder_fsync.json

@@ -352,8 +352,8 @@ class BatchProfiler:
     """Wall and CPU time per part of ``QwenVLBackend.infer_batch``, measured from outside the backend.
 
     Instruments one loaded backend instance: its image processor and ``encode`` (the rest of ``encode``
-    is the chat template and tokenisation), ``_step`` (greedy choice under the grammar mask, the mask
-    lookup and the forced tokens) as instance attributes, and forward hooks on the vision tower, the
+    is the chat template and tokenisation), ``_grammar_step`` (the grammar masks, the choice among the
+    allowed tokens and the forced runs) as instance attributes, and forward hooks on the vision tower, the
     language model (the first call of a batch is the prefill, the rest decode steps) and the LM head.
     ``other`` is what is left of the batch: input assembly, M-RoPE indexes, embedding and image-feature
     scatter, cache bookkeeping. CPU time is this process's (all its threads: with several torch threads
@@ -378,9 +378,9 @@ class BatchProfiler:
         self._image_processor = backend.image_processor
         backend.image_processor = _TimedCallable(backend.image_processor, self._add("encode_image"), self._sync)
         encode = _TimedCallable(backend.encode, self._add("encode_text"), self._sync)
-        step = _TimedCallable(backend._step, self._add("grammar_step"), lambda: None)
+        step = _TimedCallable(backend._grammar_step, self._add("grammar_step"), lambda: None)
         setattr(backend, "encode", encode)  # noqa: B010 - an instance attribute shadowing the method
-        setattr(backend, "_step", step)  # noqa: B010
+        setattr(backend, "_grammar_step", step)  # noqa: B010
 
     def _add(self, part: str) -> Callable[[Clock], None]:
         def add(elapsed: Clock) -> None:
@@ -431,7 +431,7 @@ class BatchProfiler:
             hook.remove()
         self.backend.image_processor = self._image_processor
         del self.backend.encode
-        del self.backend._step
+        del self.backend._grammar_step
 
 
 @contextmanager

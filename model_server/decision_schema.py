@@ -12,7 +12,10 @@ label (target ``wall``, box (0, 0, 1, 1), ``backward``) is an ordinary decision 
 
 ``DecisionGrammar`` is the same language as a character-level automaton for constrained decoding: at
 every prefix it knows which characters may follow, so a decoder forces the fixed scaffold and lets the
-model choose only the target, the four bounded numbers and the action.
+model choose only the target, the four bounded numbers and the action. ``regex()`` writes the language
+as a regular expression for a token-level matcher (``model_server/grammar.py``), exact except for the
+two bounds that depend on an earlier number (w ≤ 1 − x, h ≤ 1 − y): ``bounded(state)`` says where the
+automaton must still filter what the expression admits.
 """
 
 from __future__ import annotations
@@ -175,15 +178,104 @@ class DecisionGrammar:
         return state
 
     def forced_text(self, state: GrammarState) -> str:
-        """The longest run of characters that is the only way on from ``state`` (the scaffold)."""
+        """The longest run of characters that is the only way on from ``state`` (the scaffold, and the
+        digits a number's bounds leave no choice about)."""
+        return self.forced_run(state)[0]
+
+    def forced_run(self, state: GrammarState) -> tuple[str, GrammarState]:
+        """``forced_text(state)`` and the state after it (``advance(state, text)``, without the walk)."""
         run: list[str] = []
         while not self.is_complete(state):
-            nexts = [(c, s) for c in self.alphabet if (s := self._advance_char(state, c)) is not None]
-            if len(nexts) != 1:
+            segment = self.segments[state.segment]
+            if isinstance(segment, _Choice) and [o for o in segment.options if o.startswith(state.partial)] == [
+                state.partial
+            ]:  # the only option is complete: what follows is the next segment's
+                state = GrammarState(state.segment + 1, "", state.values)
+                continue
+            forced = self._forced_in_segment(state)
+            if not forced:
                 break
-            char, state = nexts[0]
-            run.append(char)
-        return "".join(run)
+            run.append(forced)
+            state = self._jump(state, segment, state.partial + forced)
+        return "".join(run), state
+
+    @staticmethod
+    def _jump(state: GrammarState, segment: _Literal | _Choice | _Number, partial: str) -> GrammarState:
+        """The state once ``partial`` (forced, so in the language) stands in ``state``'s segment."""
+        if isinstance(segment, _Literal):
+            return GrammarState(state.segment + 1, "", state.values)  # forced text ends the literal
+        if isinstance(segment, _Number) and len(partial) == DECIMALS + 2:  # "d.ddd": the number is complete
+            return GrammarState(state.segment + 1, "", (*state.values, int(partial.replace(".", ""))))
+        return GrammarState(state.segment, partial, state.values)
+
+    def _forced_in_segment(self, state: GrammarState) -> str:
+        """What is forced from ``state`` up to the end of its segment ("" where a choice comes first)."""
+        segment = self.segments[state.segment]
+        if isinstance(segment, _Literal):
+            return segment.text[len(state.partial) :]
+        if isinstance(segment, _Choice):
+            options = [o for o in segment.options if o.startswith(state.partial)]
+            if state.partial in options and len(options) > 1:
+                return ""  # complete here or longer: a choice ("left" or "left-up")
+            common = options[0]
+            for option in options[1:]:
+                while not option.startswith(common):
+                    common = common[:-1]
+            return common[len(state.partial) :]
+        low, high = self.number_range(state)
+        width = DECIMALS + 1
+        digits = state.partial.replace(".", "")
+        low, high = max(low, int(digits.ljust(width, "0"))), min(high, int(digits.ljust(width, "9")))
+        if low > high:
+            return ""
+        first, last = f"{low:0{width}d}", f"{high:0{width}d}"
+        shared = 0
+        while shared < width and first[shared] == last[shared]:
+            shared += 1
+        # The point always follows the whole digit: once that is fixed, so is the point.
+        written = f"{first[0]}.{first[1:shared]}" if shared else ""
+        return written[len(state.partial) :]
+
+    def number_range(self, state: GrammarState) -> tuple[int, int]:
+        """The bounds (milli-units) of the number segment ``state`` stands in."""
+        segment = self.segments[state.segment]
+        assert isinstance(segment, _Number)
+        offset = state.values[segment.offset_of] if segment.offset_of is not None else 0
+        return segment.minimum, SCALE - segment.reserve - offset
+
+    def next_digits(self, state: GrammarState) -> range:
+        """The digits that may come next in the number ``state`` stands in (empty where the point comes).
+        Equal to trying each digit with ``advance``, in a few integer operations."""
+        if len(state.partial) == 1:
+            return range(0)
+        low, high = self.number_range(state)
+        digits = state.partial.replace(".", "")
+        scale = 10 ** (DECIMALS - len(digits))  # the weight of the next digit
+        shift = int(digits or "0") * 10
+        return range(max(0, low // scale - shift), min(9 if digits else 1, high // scale - shift) + 1)
+
+    def in_number(self, state: GrammarState) -> bool:
+        return not self.is_complete(state) and isinstance(self.segments[state.segment], _Number)
+
+    def bounded(self, state: GrammarState) -> bool:
+        """Whether ``state`` is in a number bounded by an earlier one (w by x, h by y): there ``regex()``
+        admits digits the language does not, and a decoder filters them through ``advance``."""
+        if self.is_complete(state):
+            return False
+        segment = self.segments[state.segment]
+        return isinstance(segment, _Number) and segment.offset_of is not None
+
+    def regex(self) -> str:
+        """The language as a regular expression, each number within its own fixed bounds only."""
+        parts: list[str] = []
+        for segment in self.segments:
+            if isinstance(segment, _Literal):
+                parts.append(re.escape(segment.text))
+            elif isinstance(segment, _Choice):
+                parts.append("(" + "|".join(re.escape(o) for o in segment.options) + ")")
+            else:
+                parts.append(_number_regex(segment.minimum, SCALE - segment.reserve))
+        return "".join(parts)
 
     def _advance_char(self, state: GrammarState, char: str) -> GrammarState | None:
         if self.is_complete(state):
@@ -219,3 +311,30 @@ class DecisionGrammar:
 
 
 _NUMBER_PREFIX = re.compile(r"[01](\.\d{0," + str(DECIMALS) + "})?")
+
+
+def _digits_regex(low: int, high: int, width: int) -> str:
+    """A regular expression for the ``width``-digit zero-padded integers in [low, high] (low ≤ high)."""
+    if width == 0:
+        return ""
+    step = 10 ** (width - 1)
+    branches: list[tuple[int, int, str]] = []  # (first digit, last digit, the rest), merged where equal
+    for digit in range(low // step, high // step + 1):
+        rest_low, rest_high = max(low - digit * step, 0), min(high - digit * step, step - 1)
+        rest = "[0-9]" * (width - 1) if (rest_low, rest_high) == (0, step - 1) else None
+        rest = rest if rest is not None else _digits_regex(rest_low, rest_high, width - 1)
+        if branches and branches[-1][2] == rest and branches[-1][1] == digit - 1:
+            branches[-1] = (branches[-1][0], digit, rest)
+        else:
+            branches.append((digit, digit, rest))
+    alternatives = [(str(a) if a == b else f"[{a}-{b}]") + rest for a, b, rest in branches]
+    return alternatives[0] if len(alternatives) == 1 else "(" + "|".join(alternatives) + ")"
+
+
+def _number_regex(low: int, high: int) -> str:
+    """``d.ddd`` for the milli-unit values in [low, high]."""
+    alternatives = []
+    for whole in range(low // SCALE, high // SCALE + 1):
+        frac_low, frac_high = max(low - whole * SCALE, 0), min(high - whole * SCALE, SCALE - 1)
+        alternatives.append(f"{whole}\\." + _digits_regex(frac_low, frac_high, DECIMALS))
+    return alternatives[0] if len(alternatives) == 1 else "(" + "|".join(alternatives) + ")"

@@ -62,7 +62,7 @@ def test_profiling_changes_no_decision_and_is_removed(backend: QwenVLBackend) ->
     with throughput.profiling(backend) as profiler:
         parts = profiler.batch(batch)
         assert [r.raw_output for r in backend.infer_batch(batch)] == before
-    assert {"encode", "_step"}.isdisjoint(vars(backend))
+    assert {"encode", "_grammar_step"}.isdisjoint(vars(backend))
     assert [r.raw_output for r in backend.infer_batch(batch)] == before
     for kind in ("wall", "cpu"):
         assert set(parts[kind]) == {*throughput.PARTS, "total"}

@@ -31,10 +31,31 @@ class ModelInfo:
 
 
 @dataclass(frozen=True, slots=True)
+class Sampling:
+    """How a backend that generates tokens chooses among those the grammar allows: greedy (temperature
+    0, what every cart gets) or sampled from the softmax at ``temperature`` within ``top_p``, reproducibly
+    when ``seed`` is given."""
+
+    temperature: float = 0.0
+    top_p: float = 1.0
+    seed: int | None = None
+
+    @property
+    def greedy(self) -> bool:
+        return self.temperature == 0.0
+
+
+GREEDY = Sampling()
+
+
+@dataclass(frozen=True, slots=True)
 class BackendRequest:
     image: np.ndarray  # H×W×3 uint8 BGR, as decoded from the edge's JPEG
     stage: Stage
     instruction: str
+    sampling: Sampling = GREEDY
+    # At most this many completion tokens (the forced prefix counts); None: the backend's own bound.
+    max_tokens: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,12 +81,19 @@ class BackendResult:
     raw_output: str = ""
     error: str = ""
     stats: InferenceStats = InferenceStats()
+    cut: bool = False  # stopped at the request's max_tokens before the decision was complete
+
+
+# The start of a BackendResult.error for a request cut at its max_tokens (finish_reason "length").
+CUT_AT_MAX_TOKENS = "cut at max_tokens"
 
 
 class Backend(ABC):
     """A model that answers observations with decisions."""
 
     name: str = "backend"
+    # Whether the backend decodes tokens: only then can it sample (``Sampling``) or stop at ``max_tokens``.
+    generates_tokens: bool = False
 
     @property
     @abstractmethod

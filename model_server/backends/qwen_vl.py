@@ -1,22 +1,30 @@
 """``qwen-vl``: BiliVLA (Qwen3-VL + LoRA) through transformers and peft, with grammar-constrained decoding.
 
-Loading is offline and safetensors-only (``trust_remote_code`` off). Preprocessing is the checkpoint's
-own image processor on the frame as sent (640×480 BGR → RGB): on Qwen3-VL (patch 16, merge 2) that is
-300 image tokens. The prompt is ``model_server.prompt.build_prompt(stage)`` as a user turn with the image.
+Loading is offline and safetensors-only (``trust_remote_code`` off), from a checkpoint in the published
+layout (one ``model.safetensors`` or shards with ``model.safetensors.index.json``; the chat template in
+the tokenizer config, ``chat_template.jinja`` or ``chat_template.json``), in the backend's dtype straight
+onto its device (``device_map``: no full copy staged in host memory), with the attention implementation
+``attention_implementation(device)`` picks. Preprocessing is the checkpoint's own image processor on the
+frame as sent (640×480 BGR → RGB): on Qwen3-VL (patch 16, merge 2) that is 300 image tokens. The prompt is
+``model_server.prompt.build_prompt(stage)`` as a user turn with the image.
 
-Decoding walks ``DecisionGrammar``: where the grammar allows one continuation only (the JSON scaffold,
-``.000`` after a leading 1) its tokens are appended to the next forward pass instead of costing one pass
-each; where it branches (target, digits, action) only tokens the grammar allows can be chosen (greedy).
-The forced prefix ``{"target":"`` is part of the prefill. A batch is left-padded; rows advance by
-chunks of different lengths, so positions (M-RoPE) are given explicitly from each row's real-token
-count, and padding inside a chunk is masked out.
+Decoding walks the decision grammar at the token level (``model_server/grammar.py``, llguidance): where
+the grammar allows one continuation only (the JSON scaffold, ``.000`` after a leading 1, a digit a bound
+leaves no choice about) its tokens are appended to the next forward pass instead of costing one pass
+each; where it branches (target, digits, action) only tokens the grammar allows can be chosen, greedily
+or sampled (``BackendRequest.sampling``). The forced prefix ``{"target":"`` is part of the prefill. A
+batch is left-padded; rows advance by chunks of different lengths, so positions (M-RoPE) are given
+explicitly from each row's real-token count, and padding inside a chunk is masked out.
 
-Raises ``BackendError`` when the checkpoint cannot be loaded (missing directory, no safetensors).
+Raises ``BackendError`` when the checkpoint cannot be loaded (missing directory, no safetensors, no chat
+template, a tokenizer llguidance cannot read).
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -28,14 +36,17 @@ import torch
 from PIL import Image
 
 from model_server.backends.base import (
+    CUT_AT_MAX_TOKENS,
     Backend,
     BackendError,
     BackendRequest,
     BackendResult,
     InferenceStats,
     ModelInfo,
+    Sampling,
 )
-from model_server.decision_schema import DecisionGrammar, FormatFailure, GrammarState, parse_decision
+from model_server.decision_schema import DecisionGrammar, FormatFailure, parse_decision
+from model_server.grammar import GrammarBatch, GrammarError, TokenGrammar, token_grammar
 from model_server.prompt import PROMPT_VERSION, build_prompt
 from services.domain import Stage
 
@@ -53,19 +64,40 @@ class DecodeStats:
     preprocess_s: float = 0.0
     prefill_s: float = 0.0
     decode_s: float = 0.0
-
-
-@dataclass(slots=True)
-class _Row:
-    state: GrammarState | None
-    tokens: list[int]
-    real_length: int
-    done: bool = False
-    error: str = ""
+    grammar_cpu_s: float = 0.0  # CPU time of the grammar work (masks, forced runs), all threads
 
 
 def _weight_files(directory: Path) -> list[Path]:
     return sorted(directory.glob("*.safetensors"))
+
+
+def attention_implementation(device: torch.device) -> str:
+    """FlashAttention 2 on a CUDA device where the ``flash_attn`` package is installed, else PyTorch's
+    scaled-dot-product attention (which picks its own fused kernel on the GPU)."""
+    if device.type == "cuda" and importlib.util.find_spec("flash_attn") is not None:
+        return "flash_attention_2"
+    return "sdpa"
+
+
+def chat_template(model_dir: Path, tokenizer_template: str | None) -> str:
+    """The checkpoint's chat template: the tokenizer's own, else ``chat_template.jinja``, else the
+    ``chat_template`` of ``chat_template.json`` (the published Qwen3-VL layout). Raises ``BackendError``."""
+    if tokenizer_template:
+        return tokenizer_template
+    jinja, as_json = model_dir / "chat_template.jinja", model_dir / "chat_template.json"
+    if jinja.is_file():
+        return jinja.read_text()
+    if as_json.is_file():
+        try:
+            template = json.loads(as_json.read_text()).get("chat_template")
+        except (ValueError, AttributeError) as exc:
+            raise BackendError(f"{str(as_json)!r} is not a JSON object with a chat_template: {exc}") from exc
+        if isinstance(template, str) and template:
+            return template
+        raise BackendError(f"{str(as_json)!r} has no 'chat_template' string")
+    raise BackendError(
+        f"no chat template in {str(model_dir)!r} (tokenizer_config.json, chat_template.jinja or chat_template.json)"
+    )
 
 
 def _check_checkpoint(directory: Path, what: str) -> None:
@@ -81,6 +113,7 @@ class QwenVLBackend(Backend):
     """A local Qwen-VL checkpoint, optionally with LoRA adapters (one active at a time)."""
 
     name = "qwen-vl"
+    generates_tokens = True
 
     def __init__(
         self,
@@ -118,8 +151,14 @@ class QwenVLBackend(Backend):
         _check_checkpoint(self.model_dir, "model")
         options: dict[str, Any] = {"trust_remote_code": False, "local_files_only": True}
         try:
+            # device_map: each shard goes to the device as it is read, in the backend's dtype.
             model: Any = AutoModelForImageTextToText.from_pretrained(
-                str(self.model_dir), use_safetensors=True, dtype=self.dtype, **options
+                str(self.model_dir),
+                use_safetensors=True,
+                dtype=self.dtype,
+                device_map={"": str(self.device)},
+                attn_implementation=attention_implementation(self.device),
+                **options,
             )
             self.tokenizer: Any = AutoTokenizer.from_pretrained(str(self.model_dir), **options)
             # AutoProcessor would build Qwen3VLProcessor, whose video-processor check needs torchvision;
@@ -127,14 +166,24 @@ class QwenVLBackend(Backend):
             self.image_processor: Any = AutoImageProcessor.from_pretrained(str(self.model_dir), **options)
         except (OSError, ValueError) as exc:
             raise BackendError(f"cannot load the checkpoint in {str(self.model_dir)!r}: {exc}") from exc
-        self._model = model.to(self.device).eval()
+        self._model = model.eval()
         self.image_token_id = int(cast(int, self.tokenizer.convert_tokens_to_ids(IMAGE_PAD)))
-        self.chat_template = self.tokenizer.chat_template or self._read_chat_template()
+        self.chat_template = chat_template(self.model_dir, self.tokenizer.chat_template)
         self.grammar = DecisionGrammar()
-        self._prepare_vocabulary()
+        try:
+            self.token_grammar: TokenGrammar = token_grammar(self.tokenizer, self._vocab_size(model))
+        except GrammarError as exc:
+            where = str(self.model_dir)
+            raise BackendError(f"cannot constrain decoding with the tokenizer in {where!r}: {exc}") from exc
+        self._prompt_cache: dict[tuple[Stage, int], list[int]] = {}
         if self._initial_adapter is not None:
             self.load_adapter(str(self._initial_adapter), "default")
         self.load_s = time.perf_counter() - started
+
+    @staticmethod
+    def _vocab_size(model: Any) -> int:
+        """The width of the model's logits (Qwen3-VL-8B pads its 151,669 tokens to 151,936)."""
+        return int(model.get_output_embeddings().weight.shape[0])
 
     @property
     def module(self) -> Any:
@@ -147,33 +196,10 @@ class QwenVLBackend(Backend):
         import gc
 
         self._model = None
-        self._mask_cache.clear()
-        self._forced_cache.clear()
+        self._prompt_cache.clear()
         gc.collect()
         if self.device.type == "cuda":
             torch.cuda.empty_cache()
-
-    def _read_chat_template(self) -> str:
-        path = self.model_dir / "chat_template.jinja"
-        if not path.is_file():
-            raise BackendError(f"no chat template in {str(self.model_dir)!r} (chat_template.jinja)")
-        return path.read_text()
-
-    def _prepare_vocabulary(self) -> None:
-        """Token strings that can occur in a decision at all (the rest is masked out for good)."""
-        alphabet = set(self.grammar.alphabet)
-        special = set(self.tokenizer.all_special_ids)
-        self._candidates: list[tuple[int, str]] = []
-        for token_id in range(len(self.tokenizer)):
-            if token_id in special:
-                continue
-            text = self.tokenizer.decode([token_id])
-            if text and set(text) <= alphabet:
-                self._candidates.append((token_id, text))
-        self._mask_cache: dict[GrammarState, tuple[torch.Tensor, list[str]]] = {}
-        # After a free token: the forced run's token ids and the state after it, per state.
-        self._forced_cache: dict[GrammarState, tuple[list[int], GrammarState | None]] = {}
-        self._prompt_cache: dict[tuple[Stage, int], list[int]] = {}
 
     def load_adapter(self, adapter_dir: str, name: str) -> None:
         """Add a LoRA adapter under ``name`` and make it active; raises ``BackendError``."""
@@ -262,7 +288,7 @@ class QwenVLBackend(Backend):
             )
             text = text.replace(IMAGE_PAD, IMAGE_PAD * image_tokens, 1)
             ids = self.tokenizer.encode(text, add_special_tokens=False)
-            ids += self.tokenizer.encode(self.grammar.forced_text(self.grammar.start), add_special_tokens=False)
+            ids += self.token_grammar.prefix_ids  # the forced {"target":" as the tokenizer encodes it
             self._prompt_cache[key] = ids
         return list(ids), dict(vision)
 
@@ -273,14 +299,6 @@ class QwenVLBackend(Backend):
             return []
         with torch.inference_mode():
             return self._decode(requests)
-
-    def _allowed(self, state: GrammarState) -> tuple[torch.Tensor, list[str]]:
-        cached = self._mask_cache.get(state)
-        if cached is None:
-            pairs = [(i, s) for i, s in self._candidates if self.grammar.advance(state, s) is not None]
-            ids = torch.tensor([i for i, _ in pairs], dtype=torch.long, device=self.device)
-            cached = self._mask_cache[state] = (ids, [s for _, s in pairs])
-        return cached
 
     def _forward(self, **inputs: Any) -> Any:
         return self._model(use_cache=True, return_dict=True, **inputs)
@@ -321,21 +339,25 @@ class QwenVLBackend(Backend):
         cache, logits = out.cache, out.logits[:, -1, :]
         decode_started = time.perf_counter()  # the logits are read: the first free token can be chosen
         stats.prefill_s = decode_started - prefill_started
-        start = self.grammar.advance(self.grammar.start, self.grammar.forced_text(self.grammar.start))
-        rows = [_Row(state=start, tokens=[], real_length=len(ids)) for ids, _ in encoded]
+        limits = [min(r.max_tokens or self.max_new_tokens, self.max_new_tokens) for r in requests]
+        grammar_started = time.process_time()
+        batch = self.token_grammar.batch(limits)
+        stats.grammar_cpu_s += time.process_time() - grammar_started
+        generators = [_generator(r.sampling) for r in requests]
+        real_lengths = [len(ids) for ids, _ in encoded]
         while True:
-            chunks = [self._step(row, logits[i]) for i, row in enumerate(rows)]
-            if all(row.done for row in rows):
+            chunks = self._grammar_step(batch, logits, requests, generators, stats)
+            if batch.done:
                 break
             length = max(len(c) for c in chunks)
-            step_ids = torch.full((len(rows), length), pad_id, dtype=torch.long)
-            step_mask = torch.zeros((len(rows), length), dtype=torch.long)
-            step_pos = torch.zeros((len(rows), length), dtype=torch.long)
-            for i, (row, chunk) in enumerate(zip(rows, chunks, strict=True)):
+            step_ids = torch.full((len(requests), length), pad_id, dtype=torch.long)
+            step_mask = torch.zeros((len(requests), length), dtype=torch.long)
+            step_pos = torch.zeros((len(requests), length), dtype=torch.long)
+            for i, chunk in enumerate(chunks):
                 step_ids[i, : len(chunk)] = torch.tensor(chunk, dtype=torch.long)
                 step_mask[i, : len(chunk)] = 1
-                step_pos[i] = torch.arange(length) + row.real_length + int(deltas[i])
-                row.real_length += len(chunk)
+                step_pos[i] = torch.arange(length) + real_lengths[i] + int(deltas[i])
+                real_lengths[i] += len(chunk)
             attention = torch.cat([attention, step_mask.to(self.device)], dim=1)
             out = self._forward(
                 input_ids=step_ids.to(self.device),
@@ -346,11 +368,11 @@ class QwenVLBackend(Backend):
             stats.forward_passes += 1
             cache = out.cache
             last = torch.tensor([max(len(c), 1) - 1 for c in chunks], device=self.device)
-            logits = out.logits[torch.arange(len(rows), device=self.device), last]
+            logits = out.logits[torch.arange(len(requests), device=self.device), last]
         stats.decode_s = time.perf_counter() - decode_started
-        stats.generated_tokens = [len(row.tokens) for row in rows]
+        stats.generated_tokens = [len(row.tokens) for row in batch.rows]
         self.last_stats = stats
-        return [self._result(row, self._row_stats(stats, i)) for i, row in enumerate(rows)]
+        return [self._result(batch, i, self._row_stats(stats, i)) for i in range(len(requests))]
 
     @staticmethod
     def _row_stats(stats: DecodeStats, index: int) -> InferenceStats:
@@ -363,38 +385,45 @@ class QwenVLBackend(Backend):
             generated_tokens=stats.generated_tokens[index],
         )
 
-    def _step(self, row: _Row, logits: torch.Tensor) -> list[int]:
-        """Choose this row's next free token from ``logits`` and return it with the forced run after it."""
-        if row.done or row.state is None:
-            return []
-        if len(row.tokens) >= self.max_new_tokens:
-            row.done, row.error = True, f"no complete decision within {self.max_new_tokens} tokens"
-            return []
-        ids, texts = self._allowed(row.state)
-        if len(ids) == 0:
-            row.done, row.error = True, "the vocabulary cannot continue the decision here"
-            return []
-        best = int(torch.argmax(logits[ids].float()))
-        row.state = self.grammar.advance(row.state, texts[best])
-        chunk = [int(ids[best])]
-        if row.state is not None:
-            cached = self._forced_cache.get(row.state)
-            if cached is None:
-                forced = self.grammar.forced_text(row.state)
-                forced_ids = self.tokenizer.encode(forced, add_special_tokens=False) if forced else []
-                cached = self._forced_cache[row.state] = (
-                    forced_ids,
-                    self.grammar.advance(row.state, forced) if forced else row.state,
-                )
-            chunk += cached[0]
-            row.state = cached[1]
-        row.tokens += chunk
-        if row.state is None or self.grammar.is_complete(row.state):
-            row.done = True
-        return chunk
+    def _grammar_step(
+        self,
+        batch: GrammarBatch,
+        logits: torch.Tensor,
+        requests: Sequence[BackendRequest],
+        generators: Sequence[torch.Generator | None],
+        stats: DecodeStats,
+    ) -> list[list[int]]:
+        """Every live row's next free token (greedy or sampled among those the grammar allows, from
+        ``logits``, one row each) with the forced run after it; rows that are done get []."""
+        started = time.process_time()
+        allowed = batch.masks()
+        stats.grammar_cpu_s += time.process_time() - started
+        live = [i for i, ids in enumerate(allowed) if len(ids)]
+        chunks: list[list[int]] = [[] for _ in requests]
+        if not live:
+            return chunks
+        width = max(len(allowed[i]) for i in live)
+        index = np.zeros((len(live), width), dtype=np.int64)
+        for k, i in enumerate(live):
+            index[k, : len(allowed[i])] = allowed[i]
+            index[k, len(allowed[i]) :] = allowed[i][0]  # padding repeats an allowed token: never chosen twice
+        rows = torch.tensor(live, device=logits.device)
+        # One small gather and one copy to the host per step: the allowed tokens' logits only.
+        values = logits[rows].gather(1, torch.from_numpy(index).to(logits.device)).float().cpu()
+        for k, i in enumerate(live):
+            count = len(allowed[i])
+            choice = _choose(values[k, :count], requests[i].sampling, generators[i])
+            started = time.process_time()
+            chunks[i] = batch.accept(i, int(allowed[i][choice]))
+            stats.grammar_cpu_s += time.process_time() - started
+        return chunks
 
-    def _result(self, row: _Row, stats: InferenceStats) -> BackendResult:
-        raw = self.grammar.forced_text(self.grammar.start) + str(self.tokenizer.decode(row.tokens))
+    def _result(self, batch: GrammarBatch, index: int, stats: InferenceStats) -> BackendResult:
+        row = batch.rows[index]
+        raw = str(self.tokenizer.decode(row.tokens))
+        if row.cut:
+            error = f"{CUT_AT_MAX_TOKENS}={row.max_tokens} before the decision was complete"
+            return BackendResult(ok=False, raw_output=raw, error=error, stats=stats, cut=True)
         if row.error:
             return BackendResult(ok=False, raw_output=raw, error=row.error, stats=stats)
         parsed = parse_decision(raw)
@@ -403,3 +432,27 @@ class QwenVLBackend(Backend):
         return BackendResult(
             ok=True, target=parsed.target, box=parsed.box, action=parsed.action, raw_output=raw, stats=stats
         )
+
+
+def _generator(sampling: Sampling) -> torch.Generator | None:
+    """A CPU generator for a sampled request (seeded when asked: the same seed gives the same answer)."""
+    if sampling.greedy:
+        return None
+    generator = torch.Generator()
+    if sampling.seed is not None:
+        generator.manual_seed(sampling.seed)
+    else:
+        generator.seed()
+    return generator
+
+
+def _choose(values: torch.Tensor, sampling: Sampling, generator: torch.Generator | None) -> int:
+    """The index of the chosen token among the allowed tokens' logits ``values`` (CPU, float32)."""
+    if sampling.greedy or generator is None:
+        return int(torch.argmax(values))
+    probabilities = torch.softmax(values / sampling.temperature, dim=0)
+    if sampling.top_p < 1.0:
+        ordered, order = torch.sort(probabilities, descending=True)
+        keep = torch.cumsum(ordered, dim=0) - ordered < sampling.top_p  # the smallest set reaching top_p
+        probabilities = torch.zeros_like(probabilities).scatter(0, order[keep], ordered[keep])
+    return int(torch.multinomial(probabilities, 1, generator=generator))

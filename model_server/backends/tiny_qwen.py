@@ -107,10 +107,32 @@ def _merges(bpe: Tokenizer) -> list[Any]:
     return merges
 
 
+def real_tokenizer(tokenizer_dir: str | Path) -> Any:
+    """A published tokenizer (``tokenizer.json`` + ``tokenizer_config.json``, e.g. Qwen3's from
+    ``scripts/install-tokenizers.sh``), with the chat template above: Qwen3's own template has no image
+    parts. Raises ``OSError`` if the folder has no tokenizer."""
+    from transformers import AutoTokenizer
+
+    tokenizer: Any = AutoTokenizer.from_pretrained(str(tokenizer_dir), local_files_only=True)
+    missing = [t for t in SPECIAL_TOKENS if tokenizer.convert_tokens_to_ids(t) in (None, tokenizer.unk_token_id)]
+    if missing:
+        raise OSError(f"the tokenizer in {tokenizer_dir} lacks Qwen's special tokens {missing}")
+    return tokenizer
+
+
+# Qwen3-VL-8B's embedding rows (config.json vocab_size) for its 151,669 tokens.
+QWEN_VOCAB_ROWS = 151936
+
+
+def padded_vocabulary(tokenizer: Any) -> int:
+    """The logits width for ``tokenizer``: Qwen's published width for a Qwen-sized vocabulary, else its size."""
+    return QWEN_VOCAB_ROWS if VOCAB_SIZE + len(SPECIAL_TOKENS) < len(tokenizer) <= QWEN_VOCAB_ROWS else len(tokenizer)
+
+
 def _config(tokenizer: Any) -> Qwen3VLConfig:
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS}
     text = {
-        "vocab_size": len(tokenizer),
+        "vocab_size": padded_vocabulary(tokenizer),
         "hidden_size": 32,
         "intermediate_size": 64,
         "num_hidden_layers": 2,
@@ -151,12 +173,16 @@ def _config(tokenizer: Any) -> Qwen3VLConfig:
     )
 
 
-def init_tiny(out_dir: str | Path, adapter_dir: str | Path | None = None, seed: int = 0) -> None:
-    """Write a tiny random Qwen3-VL checkpoint to ``out_dir`` (and a LoRA adapter to ``adapter_dir``)."""
+def init_tiny(
+    out_dir: str | Path, adapter_dir: str | Path | None = None, seed: int = 0, tokenizer_dir: str | Path | None = None
+) -> None:
+    """Write a tiny random Qwen3-VL checkpoint to ``out_dir`` (and a LoRA adapter to ``adapter_dir``).
+    With ``tokenizer_dir`` it uses that tokenizer (``real_tokenizer``) and its vocabulary instead of the
+    640-token one trained here: the same model at Qwen3's real vocabulary (embeddings 151,936 × 32)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    tokenizer = _tokenizer(seed)
+    tokenizer = real_tokenizer(tokenizer_dir) if tokenizer_dir is not None else _tokenizer(seed)
     model = Qwen3VLForConditionalGeneration(_config(tokenizer)).eval()
     model.generation_config.eos_token_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
     model.generation_config.pad_token_id = tokenizer.pad_token_id

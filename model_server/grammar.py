@@ -1,0 +1,243 @@
+"""The decision grammar at the token level, for any tokenizer: llguidance computes which tokens may come next.
+
+``TokenGrammar`` is the decision language (``DecisionGrammar.regex()``) compiled by llguidance for one
+tokenizer, built once per tokenizer and shared (``token_grammar``: at Qwen3's 151,669 tokens building
+the token trie takes about a second; the cache holds a few tokenizers, never more). ``GrammarBatch``
+walks one batch of rows through it:
+
+* ``masks()`` computes every live row's token mask in one call (llguidance's executor, rows in
+  parallel, the GIL released) and returns each row's allowed token ids;
+* where the regular expression admits more than the language (w ≤ 1 − x, h ≤ 1 − y, which depend on an
+  earlier number), the row's ``DecisionGrammar`` state filters the few digit tokens left: the answer
+  is always in the language that ``parse_decision`` accepts;
+* ``accept(row, token)`` consumes the chosen token and returns it with the run of text the grammar
+  then forces (the scaffold, the digits a bound leaves no choice about), tokenized as the tokenizer
+  encodes it alone, which is how training feeds the answer: a decoder feeds the whole chunk in one
+  forward pass.
+
+Memory is bounded: per row one matcher (a copy of the compiled one) and its tokens; the only caches
+are the compiled grammar per tokenizer and the token ids of each forced run, of which the grammar has
+a fixed, small set (the scaffold pieces and the number tails), capped anyway.
+
+A token the grammar refuses (a tokenizer whose pieces cross the bounded numbers in a way the filter
+cannot see, or a broken tokenizer) ends its row with an error, which the backend reports as a format
+failure: never a guess.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from llguidance import LLExecutor, LLMatcher, LLTokenizer
+
+from model_server.decision_schema import DecisionGrammar, GrammarState
+
+# Distinct tokenizers kept compiled (a server holds one base, a bench two): each is ~100 MB at 151k tokens.
+_TOKENIZERS_KEPT = 4
+# Forced runs per tokenizer: the grammar has a few hundred (scaffold pieces, number tails); a cap anyway.
+_FORCED_RUNS_KEPT = 4096
+
+
+class GrammarError(RuntimeError):
+    """The grammar cannot be compiled for this tokenizer (llguidance's reason)."""
+
+
+@dataclass(slots=True)
+class GrammarRow:
+    """One request's walk through the grammar."""
+
+    matcher: LLMatcher
+    state: GrammarState | None
+    max_tokens: int  # completion tokens allowed (the prefix counts)
+    tokens: list[int] = field(default_factory=list)  # the completion: prefix, then chosen and forced tokens
+    done: bool = False
+    error: str = ""
+    cut: bool = False  # stopped by max_tokens before the decision was complete
+
+
+class TokenGrammar:
+    """The decision grammar compiled for one tokenizer.
+
+    ``tokenizer_json`` is the tokenizer's ``tokenizer.json`` text; ``vocab_size`` the width of the model's
+    logits (it may exceed the tokenizer's: the rest is never allowed); ``encode`` the tokenizer's own
+    encoding of a text without special tokens (forced runs are fed as training feeds them).
+    Raises ``GrammarError``."""
+
+    def __init__(self, tokenizer_json: str, vocab_size: int, encode: Callable[[str], list[int]]) -> None:
+        self.grammar = DecisionGrammar()
+        self.vocab_size = vocab_size
+        self._encode = encode
+        try:
+            self.tokenizer = LLTokenizer(tokenizer_json, n_vocab=vocab_size)
+        except (ValueError, RuntimeError) as exc:
+            raise GrammarError(f"llguidance cannot read this tokenizer: {exc}") from exc
+        self._compiled = LLMatcher.grammar_from_regex(self.grammar.regex())
+        self._template = LLMatcher(self.tokenizer, self._compiled, log_level=0)
+        if self._template.is_error():
+            raise GrammarError(f"the decision grammar does not compile: {self._template.get_error()}")
+        self.words = (vocab_size + 31) // 32  # 32-bit words of one token mask
+        self._executor = LLExecutor()
+        self._forced_ids = functools.lru_cache(maxsize=_FORCED_RUNS_KEPT)(self._tokenize)
+        # Digits are single tokens in Qwen's tokenizers (its pre-tokenizer splits numbers into digits): at a
+        # digit, the allowed tokens are those of the digits the number's range allows, from this table.
+        digit_ids = [self._encode(str(d)) for d in range(10)]
+        self.digit_ids = tuple(ids[0] for ids in digit_ids) if all(len(ids) == 1 for ids in digit_ids) else None
+        self.prefix_text = self.grammar.forced_text(self.grammar.start)
+        self.prefix_ids = self._forced_ids(self.prefix_text)
+        self._start = self.grammar.advance(self.grammar.start, self.prefix_text)
+
+    def _tokenize(self, text: str) -> tuple[int, ...]:
+        return tuple(self._encode(text))
+
+    def batch(self, max_tokens: Sequence[int]) -> GrammarBatch:
+        """A batch of ``len(max_tokens)`` rows, the forced prefix already consumed by each."""
+        rows = []
+        for limit in max_tokens:
+            matcher = self._template.deep_copy()
+            row = GrammarRow(matcher=matcher, state=self._start, max_tokens=limit, tokens=list(self.prefix_ids))
+            if not matcher.consume_tokens(list(self.prefix_ids)):
+                row.done, row.error = True, f"the tokenizer's prefix tokens are refused: {matcher.get_error()}"
+            elif len(row.tokens) >= limit:
+                row.done, row.cut = True, True
+            rows.append(row)
+        return GrammarBatch(self, rows)
+
+    def token_text(self, token: int) -> str:
+        return self.tokenizer.decode_bytes([token]).decode("utf-8", errors="replace")
+
+
+class GrammarBatch:
+    def __init__(self, grammar: TokenGrammar, rows: list[GrammarRow]) -> None:
+        self.grammar = grammar
+        self.rows = rows
+        self._bitmask = np.zeros((len(rows), grammar.words), dtype=np.int32)
+
+    @property
+    def done(self) -> bool:
+        return all(row.done for row in self.rows)
+
+    def masks(self) -> list[np.ndarray]:
+        """The allowed token ids of every row (empty for a row that is done), in row order."""
+        by_table = [self._digits(row) if not row.done else None for row in self.rows]
+        live = [i for i, row in enumerate(self.rows) if not row.done and by_table[i] is None]
+        pointer, size = self._bitmask.ctypes.data, self._bitmask.shape[1] * 4
+        if len(live) == 1:  # one row: in this thread (handing one mask to the executor's threads costs more)
+            self.rows[live[0]].matcher.unsafe_compute_mask_ptr(pointer + live[0] * size, size)
+        elif live:
+            self.grammar._executor.unsafe_compute_mask_ptr(
+                [(self.rows[i].matcher, i) for i in live], pointer, size, len(self.rows)
+            )
+        allowed: list[np.ndarray] = []
+        for i, row in enumerate(self.rows):
+            if row.done:
+                allowed.append(np.empty(0, dtype=np.int64))
+                continue
+            table = by_table[i]
+            if table is not None:
+                allowed.append(table)
+                continue
+            ids = _set_bits(self._bitmask[i])
+            if row.matcher.is_error():
+                row.done, row.error = True, f"the grammar matcher failed: {row.matcher.get_error()}"
+                ids = ids[:0]
+            elif row.state is not None and self.grammar.grammar.bounded(row.state):
+                ids = self._within_bounds(row.state, ids)
+            if len(ids) == 0 and not row.done:
+                row.done, row.error = True, "the vocabulary cannot continue the decision here"
+            allowed.append(ids)
+        return allowed
+
+    def _digits(self, row: GrammarRow) -> np.ndarray | None:
+        """At a digit of a number: the token ids of the digits its range allows (None elsewhere, or for a
+        tokenizer whose digits are not single tokens: then llguidance's mask and the filter decide)."""
+        grammar, table = self.grammar.grammar, self.grammar.digit_ids
+        state = row.state
+        if table is None or state is None or not grammar.in_number(state) or len(state.partial) == 1:
+            return None
+        return np.array([table[d] for d in grammar.next_digits(state)], dtype=np.int64)
+
+    def _within_bounds(self, state: GrammarState, ids: np.ndarray) -> np.ndarray:
+        """The tokens of ``ids`` the language allows from ``state`` (single digits by the number's range,
+        anything longer by the automaton itself)."""
+        grammar, text = self.grammar.grammar, self.grammar.token_text
+        digits = grammar.next_digits(state)
+        kept = []
+        for token in ids.tolist():
+            piece = text(token)
+            if len(piece) == 1 and piece.isdigit():
+                if int(piece) in digits:
+                    kept.append(token)
+            elif grammar.advance(state, piece) is not None:
+                kept.append(token)
+        return np.array(kept, dtype=np.int64)
+
+    def accept(self, index: int, token: int) -> list[int]:
+        """Consume ``token`` (chosen from ``masks()[index]``) for row ``index``; returns the tokens to feed
+        next: ``token`` and the forced run after it (cut at the row's ``max_tokens``)."""
+        row = self.rows[index]
+        grammar = self.grammar.grammar
+        row.state = grammar.advance(row.state, self.grammar.token_text(token))
+        chunk = [token]
+        if row.state is None or not row.matcher.consume_token(token):
+            row.done, row.error = True, "the chosen token leaves the decision grammar"
+        else:
+            forced, after = grammar.forced_run(row.state)
+            if forced:
+                forced_ids = list(self.grammar._forced_ids(forced))
+                if not row.matcher.consume_tokens(forced_ids):
+                    row.done, row.error = True, f"the forced text {forced!r} is refused: {row.matcher.get_error()}"
+                row.state = after
+                chunk += forced_ids
+            if row.state is None or grammar.is_complete(row.state):
+                row.done = True
+        room = row.max_tokens - len(row.tokens)
+        if len(chunk) > room or (len(chunk) == room and not row.done):  # the limit comes first
+            chunk = chunk[:room]
+            row.done, row.cut = True, not row.error
+        row.tokens += chunk
+        return chunk
+
+
+def _set_bits(words: np.ndarray) -> np.ndarray:
+    """Indices of the set bits of a little-endian bitmask of 32-bit words."""
+    nonzero = np.flatnonzero(words)
+    if len(nonzero) == 0:
+        return np.empty(0, dtype=np.int64)
+    bits = np.unpackbits(words[nonzero].view(np.uint8).reshape(-1, 4), axis=1, bitorder="little")
+    rows, columns = np.nonzero(bits)
+    return nonzero[rows] * 32 + columns
+
+
+def token_grammar(tokenizer: object, vocab_size: int) -> TokenGrammar:
+    """The decision grammar for a Hugging Face fast tokenizer (compiled once per tokenizer and vocab size).
+    Raises ``GrammarError`` for a tokenizer without a ``tokenizers`` backend."""
+    backend = getattr(tokenizer, "backend_tokenizer", None)
+    if backend is None:
+        kind = type(tokenizer).__name__
+        raise GrammarError(f"{kind} has no tokenizers backend (tokenizer.json): use a fast tokenizer")
+    tokenizer_json = backend.to_str()
+    digest = hashlib.sha256(tokenizer_json.encode()).hexdigest()
+    return _cached(digest, vocab_size, tokenizer_json, tokenizer)
+
+
+_by_digest: dict[tuple[str, int], TokenGrammar] = {}
+
+
+def _cached(digest: str, vocab_size: int, tokenizer_json: str, tokenizer: object) -> TokenGrammar:
+    key = (digest, vocab_size)
+    found = _by_digest.get(key)
+    if found is None:
+        encode = getattr(tokenizer, "encode")  # noqa: B009 - any HF tokenizer
+
+        def encode_plain(text: str) -> list[int]:
+            return list(encode(text, add_special_tokens=False))
+
+        found = TokenGrammar(tokenizer_json, vocab_size, encode_plain)
+        while len(_by_digest) >= _TOKENIZERS_KEPT:
+            _by_digest.pop(next(iter(_by_digest)))
+        _by_digest[key] = found
+    return found

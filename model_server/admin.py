@@ -2,8 +2,10 @@
 
 The key's last part names the operation for people reading traces (``…/admin/activate``); the
 payload's ``op`` is what counts, and a key that names another operation is refused. Queries are read
-from a FIFO channel by one thread, so operations run one after another and a long load does not
-block Zenoh's own threads; a client waiting on a load should give its query a long timeout.
+from a FIFO channel by one thread: list and status are answered there at once, every other operation
+in a thread of its own, so a status or a rollback never waits behind a load (``ModelHost`` serialises
+what must be). Every query gets a reply, a refusal with its reason when anything fails; a client
+waiting on a load should give its query a long timeout.
 Access control (who may send these) is the router's ACL (the deployment's zenohd config).
 """
 
@@ -40,26 +42,45 @@ class AdminFrontend:
                 query = self._channel.recv()
             except zenoh.ZError:  # undeclared
                 return
-            try:
-                self._on_query(query)
-            except Exception:
-                log.exception("could not answer an admin query")
-            finally:
-                query.drop()
+            command = self._command(query)
+            if command is None or command.op in (pb.MODEL_OP_LIST, pb.MODEL_OP_STATUS):
+                self._answer(query, command)
+            else:
+                worker = threading.Thread(target=self._answer, args=(query, command), name="zenoh-admin-op")
+                worker.daemon = True
+                worker.start()
 
-    def _on_query(self, query: zenoh.Query) -> None:
+    def _command(self, query: zenoh.Query) -> pb.ModelCommand | None:
+        """The query's command, or None after replying to one that is not a valid command."""
         payload = query.payload
         try:
             command = pb.ModelCommand.FromString(payload.to_bytes() if payload is not None else b"")
         except DecodeError:
             self._reply(query, pb.ModelStatus(ok=False, error="payload is not a bilivla.v1.ModelCommand"))
-            return
+            query.drop()
+            return None
         named = str(query.key_expr).rsplit("/", 1)[-1]
         if command.op == pb.MODEL_OP_UNSPECIFIED or named != op_name(command.op):
             error = f"the key names {named!r} but the command is {op_name(command.op)!r}"
             self._reply(query, pb.ModelStatus(ok=False, error=error))
+            query.drop()
+            return None
+        return command
+
+    def _answer(self, query: zenoh.Query, command: pb.ModelCommand | None) -> None:
+        if command is None:
             return
-        self._reply(query, self.host.execute(command))
+        try:
+            status = self.host.execute(command)
+        except Exception as exc:  # ModelHost refuses what it knows; anything else is still answered
+            log.exception("could not execute an admin command")
+            status = pb.ModelStatus(ok=False, error=f"{type(exc).__name__}: {exc}")
+        try:
+            self._reply(query, status)
+        except Exception:
+            log.exception("could not reply to an admin query")
+        finally:
+            query.drop()
 
     @staticmethod
     def _reply(query: zenoh.Query, status: pb.ModelStatus) -> None:

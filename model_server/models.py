@@ -5,9 +5,13 @@
 time. What each operation guarantees:
 
 * **load** verifies every digest of the version's manifest (``model_server/registry.py``) before a
-  weight is read, builds its own backend beside the active one (each loaded version holds its own
-  weights: for an 8B base in bf16 that is about 17 GB of GPU memory per loaded version), loads it and
-  warms it up with N synthetic decisions. Only then does it count as loaded.
+  weight is read, checks on a GPU that the weights it would add fit the free memory
+  (``check_free_memory``), loads it beside the active one and warms it up with N synthetic decisions.
+  Only then does it count as loaded. qwen-vl versions on the same base checkpoint share one copy of
+  it (``model_server/shared_base.py``): a second adapter version adds only its adapter. A load runs
+  outside the operations' lock, so status, list, activate and rollback answer while it runs; one
+  load at a time. Any failure — a registry or backend error, a shape mismatch, out of memory — is a
+  refusal with its reason, and leaves nothing loaded.
 * **activate** swaps the engine's backend between batches (``Engine.swap``): a batch in flight
   finishes on the old version, the next one runs on the new one, and every Decision names the
   version that computed it. Refused while a cart reports itself autonomous (or in fallback) unless
@@ -29,6 +33,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
@@ -42,7 +47,8 @@ from model_server.backends.base import (
     create_backend,
 )
 from model_server.engine import Engine
-from model_server.registry import Manifest, Registry, RegistryError, backend_options, verify
+from model_server.registry import BASE_PREFIX, Manifest, Registry, RegistryError, backend_options, base_dir, verify
+from model_server.shared_base import BasePool
 from protos import pb
 from services import keys
 from services.domain import Mode
@@ -91,14 +97,74 @@ def model_ref(model: ModelInfo | None) -> pb.ModelRef:
     return pb.ModelRef(name=model.name, version=model.version, digest=model.digest)
 
 
-def open_version(registry: Registry, ref: str, device: str | None = None, dtype: str | None = None) -> VersionedBackend:
-    """Verify ``ref``'s files and build (not load) its backend. Raises ``RegistryError``/``BackendError``."""
+def open_version(
+    registry: Registry,
+    ref: str,
+    device: str | None = None,
+    dtype: str | None = None,
+    bases: BasePool | None = None,
+) -> VersionedBackend:
+    """Verify ``ref``'s files and build (not load) its backend: a qwen-vl version is a view on its base
+    in ``bases`` (shared with every other version of that base). Raises ``RegistryError``/``BackendError``."""
     manifest = registry.get(ref)
     verify(manifest, registry.root)
     options = backend_options(manifest, registry.root)
-    taken = backend_spec(manifest.backend).options
-    options |= {name: value for name, value in {"device": device, "dtype": dtype}.items() if name in taken}
+    spec = backend_spec(manifest.backend)
+    if spec.shares_base and bases is not None:
+        adapter = options["adapter_dir"]
+        view = bases.view(str(options["model_dir"]), str(adapter) if adapter else None, device, dtype)
+        return VersionedBackend(view, manifest)
+    options |= {name: value for name, value in {"device": device, "dtype": dtype}.items() if name in spec.options}
     return VersionedBackend(create_backend(manifest.backend, **options), manifest)
+
+
+# What a load needs beyond the weights (activations, the KV cache of a batch, allocator slack).
+LOAD_HEADROOM_BYTES = 2 * 2**30
+
+
+def check_free_memory(needed_bytes: int, free_bytes: int, what: str, headroom_bytes: int = LOAD_HEADROOM_BYTES) -> None:
+    """Refuse (``AdminError``) a load whose weights plus ``headroom_bytes`` do not fit ``free_bytes``."""
+    if needed_bytes + headroom_bytes > free_bytes:
+        gib = 2**30
+        raise AdminError(
+            f"not enough free GPU memory to load {what}: its weights need {needed_bytes / gib:.2f} GiB "
+            f"+ {headroom_bytes / gib:.2f} GiB headroom, {free_bytes / gib:.2f} GiB is free: "
+            "unload a version first"
+        )
+
+
+def weight_bytes(manifest: Manifest, root: Path, bases: BasePool | None) -> int:
+    """Bytes of the safetensors the version would add to memory: its adapter's, and its base's unless
+    ``bases`` already holds that base."""
+    base = base_dir(manifest, root)
+    held = bases is not None and base is not None and any(
+        Path(b.model_dir).resolve() == base.resolve() for b in bases.bases()
+    )
+    version_dir = Path(root) / manifest.name / manifest.version
+    total = 0
+    for rel in manifest.files:
+        if not rel.endswith(".safetensors"):
+            continue
+        in_base = rel.startswith(BASE_PREFIX) or (manifest.base is not None and rel.startswith(manifest.base + "/"))
+        if in_base and held:
+            continue
+        path = base / rel.removeprefix(BASE_PREFIX) if rel.startswith(BASE_PREFIX) and base else version_dir / rel
+        total += path.stat().st_size
+    return total
+
+
+def free_device_bytes(device: str | None) -> int | None:
+    """Free memory of the CUDA device a load would use (None: not a GPU, nothing to check)."""
+    import importlib
+
+    try:
+        torch = importlib.import_module("torch")
+    except ImportError:
+        return None
+    if not torch.cuda.is_available() or (device is not None and not device.startswith("cuda")):
+        return None
+    free, _total = torch.cuda.mem_get_info(torch.device(device or "cuda"))
+    return int(free)
 
 
 @dataclass(slots=True)
@@ -146,6 +212,7 @@ class ModelHost:
         dtype: str | None = None,
         warm_up: int = 3,
         carts: MovingCarts | None = None,
+        bases: BasePool | None = None,
     ) -> None:
         self.engine = engine
         self.registry = registry
@@ -153,7 +220,9 @@ class ModelHost:
         self.device, self.dtype = device, dtype
         self.warm_up = warm_up
         self.carts = carts
+        self.bases = bases if bases is not None else BasePool()
         self._lock = threading.Lock()
+        self._loading: str | None = None  # the version a load is reading (one at a time, outside _lock)
         startup = engine.backend
         self._loaded: dict[str, _Loaded] = {ref_of(startup.model): _Loaded(startup, 0.0)}
         self._previous: str | None = None
@@ -176,12 +245,19 @@ class ModelHost:
         if handler is None:
             return self._status(ok=False, error=f"unknown model operation {command.op}")
         if command.op in (pb.MODEL_OP_LIST, pb.MODEL_OP_STATUS):
-            return self._status(ok=True)  # read-only: answers even while a long load holds the lock
-        with self._lock:
-            try:
-                status = self._status(ok=True, message=handler())
-            except (AdminError, RegistryError, BackendError) as exc:
-                status = self._status(ok=False, error=str(exc))
+            return self._status(ok=True)  # read-only: answers even while a load runs
+        try:
+            if command.op == pb.MODEL_OP_LOAD:  # long: takes the lock only to check and to publish
+                message = handler()
+            else:
+                with self._lock:
+                    message = handler()
+            status = self._status(ok=True, message=message)
+        except (AdminError, RegistryError, BackendError) as exc:
+            status = self._status(ok=False, error=str(exc))
+        except Exception as exc:  # a bug or the device (out of memory): still a refusal with its reason
+            log.exception("model %s %s failed", op, command.version or "-")
+            status = self._status(ok=False, error=f"{op} failed: {type(exc).__name__}: {exc}")
         outcome = status.message if status.ok else f"refused: {status.error}"
         log.info("model %s %s asked by %s: %s", op, command.version or "-", who, outcome)
         return status
@@ -207,18 +283,32 @@ class ModelHost:
             raise AdminError("this server has no model registry (set registry = DIR in its config)")
         manifest = self.registry.get(ref)
         key = f"{manifest.name}/{manifest.version}"
-        if key in self._loaded:
-            return f"{key} is already loaded"
-        started = time.perf_counter()
-        backend = open_version(self.registry, key, self.device, self.dtype)
-        backend.load()
+        with self._lock:
+            if key in self._loaded:
+                return f"{key} is already loaded"
+            if self._loading is not None:
+                raise AdminError(f"a load of {self._loading} is running: one load at a time, ask again when it ends")
+            self._loading = key
         try:
-            backend.warm_up(warm_up)
-        except BaseException:
-            backend.unload()
-            raise
-        load_s = time.perf_counter() - started
-        self._loaded[key] = _Loaded(backend, load_s)
+            started = time.perf_counter()
+            backend = open_version(self.registry, key, self.device, self.dtype, self.bases)
+            if (free := free_device_bytes(self.device)) is not None:
+                check_free_memory(weight_bytes(manifest, self.registry.root, self.bases), free, key)
+            try:
+                backend.load()
+                backend.warm_up(warm_up)
+            except (AdminError, RegistryError, BackendError):
+                backend.unload()
+                raise
+            except Exception as exc:  # RuntimeError: a shape mismatch, torch.cuda.OutOfMemoryError, …
+                backend.unload()
+                raise AdminError(f"loading {key} failed: {type(exc).__name__}: {exc}") from exc
+            load_s = time.perf_counter() - started
+            with self._lock:
+                self._loaded[key] = _Loaded(backend, load_s)
+        finally:
+            with self._lock:
+                self._loading = None
         return f"loaded {key} in {load_s:.2f} s ({warm_up} warm-up decisions)"
 
     def _guard(self, force: bool, what: str) -> None:
@@ -283,10 +373,11 @@ class ModelHost:
     def _status(self, ok: bool, error: str = "", message: str = "") -> pb.ModelStatus:
         active = self.engine.backend.model
         shadow = self.engine.shadow
+        loading = self._loading
         status = pb.ModelStatus(
             ok=ok,
             error=error,
-            message=message,
+            message=message or (f"loading {loading}" if loading else ""),
             server_id=self.server_id,
             active=model_ref(active),
             shadow=model_ref(shadow.model if shadow is not None else None),

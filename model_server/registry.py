@@ -1,6 +1,7 @@
 """The model registry: packed model versions on disk, each verified file by file before it is loaded.
 
-Layout: ``<root>/<name>/<version>/manifest.json`` beside the version's files. A ``qwen-vl`` version
+Layout: ``<root>/<name>/<version>/manifest.json`` beside the version's files; ``<root>/bases/`` holds
+base checkpoints that adapter versions name (it is not a version name, and never listed as one). A ``qwen-vl`` version
 carries either a full checkpoint in ``model/`` (and optionally a LoRA in ``adapter/``), or only a LoRA
 in ``adapter/`` on a base checkpoint outside the registry (an 8B base is 16 GB, shared by many
 adapters), named by absolute path and hashed file by file as ``base:<path>`` entries. A ``reference``
@@ -44,6 +45,7 @@ NAME_PATTERN = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
 PICKLE_SUFFIXES = frozenset({".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle"})  # no pickle anywhere
 EVALUATION_KEYS = ("miou", "pr", "sr")  # the paper's metrics, each in [0, 1]
 _PARTIAL = ".partial-"  # infix of the hidden folder an unfinished pack writes into
+BASES = "bases"  # <root>/bases/: base checkpoints beside the versions, not a version name
 _BLOCK = 1 << 20
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 
@@ -140,6 +142,8 @@ def check_name(value: object, what: str, where: str) -> str:
             f"{where}: {what} {shown} is not allowed: use letters, digits, '_', '.' and '-' "
             "(not starting with '.'), it becomes a folder name and a Zenoh key part"
         )
+    if "name" in what and value == BASES:
+        raise RegistryError(f"{where}: the name {BASES!r} is the registry's folder of base checkpoints: choose another")
     return value
 
 
@@ -516,7 +520,8 @@ class Registry:
         problems: list[_Problem] = []
         if not self.root.is_dir():
             return [], [_Problem("", self.root, f"the registry folder {self.root} does not exist")]
-        for name_dir in sorted(p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        names = (p for p in self.root.iterdir() if p.is_dir() and not p.name.startswith(".") and p.name != BASES)
+        for name_dir in sorted(names):
             for version_dir in sorted(p for p in name_dir.iterdir() if p.is_dir()):
                 ref = f"{name_dir.name}/{version_dir.name}"
                 if version_dir.name.startswith("."):

@@ -30,6 +30,7 @@ from model_server.http_auth import InferenceToken
 from model_server.metrics import ServerMetrics
 from model_server.models import ModelHost, MovingCarts, open_version
 from model_server.registry import Registry
+from model_server.shared_base import BasePool
 from model_server.zenoh_frontend import ZenohFrontend
 from services.http_bind import require_safe_bind, tls_options
 from services.zenoh_session import open_session
@@ -45,9 +46,11 @@ class ModelServer:
         self.registry = registry if registry is not None else CollectorRegistry()
         self.metrics = ServerMetrics(self.registry)
         self.versions = Registry(Path(config.registry)) if config.registry else None
+        self.bases = BasePool()  # one copy of each base checkpoint, whatever versions use it
         if backend is None:
             if self.versions is not None and config.version:  # verified before a weight is read
-                backend = open_version(self.versions, config.version, config.device or None, config.dtype or None)
+                device, dtype = config.device or None, config.dtype or None
+                backend = open_version(self.versions, config.version, device, dtype, self.bases)
             else:
                 backend = create_backend(config.backend, **config.backend_options())
         self.backend = backend
@@ -68,6 +71,7 @@ class ModelServer:
             device=config.device or None,
             dtype=config.dtype or None,
             warm_up=config.warm_up_decisions,
+            bases=self.bases,
         )
         self._session: zenoh.Session | None = None
         self._frontend: ZenohFrontend | None = None

@@ -141,6 +141,8 @@ class BackendSpec:
     options: tuple[str, ...] = ()
     # How reports and tables name it; empty: its registry name.
     label: str = ""
+    # Whether its versions are LoRA adapters on a base that the model host's BasePool holds once for all.
+    shares_base: bool = False
 
 
 # The one place that names the backends: the config, the registry, the CLI and the reports ask it.
@@ -151,7 +153,9 @@ BACKENDS: dict[str, BackendSpec] = {
         label="reference (classical baseline, not BiliVLA)",
     ),
     "qwen-vl": BackendSpec(
-        "model_server.backends.qwen_vl:QwenVLBackend", options=("model_dir", "adapter_dir", "device", "dtype")
+        "model_server.backends.qwen_vl:QwenVLBackend",
+        options=("model_dir", "adapter_dir", "device", "dtype"),
+        shares_base=True,
     ),
     "il-cnn": BackendSpec("model_server.backends.il_cnn:ILCNNBackend", options=("model_dir", "device")),
 }

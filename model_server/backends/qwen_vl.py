@@ -201,8 +201,8 @@ class QwenVLBackend(Backend):
         if self.device.type == "cuda":
             torch.cuda.empty_cache()
 
-    def load_adapter(self, adapter_dir: str, name: str) -> None:
-        """Add a LoRA adapter under ``name`` and make it active; raises ``BackendError``."""
+    def load_adapter(self, adapter_dir: str, name: str, activate: bool = True) -> None:
+        """Add a LoRA adapter under ``name`` (and make it active); raises ``BackendError``."""
         from peft import PeftModel
 
         path = Path(adapter_dir)
@@ -225,7 +225,39 @@ class QwenVLBackend(Backend):
         self._model.eval()
         self._slots[name] = slot
         self.adapter_dirs[name] = path
-        self.set_adapter(name)
+        if activate or self.active_adapter is None:
+            self.set_adapter(name)
+        else:  # peft activates what it loads: put the active one back
+            self._model.set_adapter(self._slots[self.active_adapter])
+
+    def delete_adapter(self, name: str) -> None:
+        """Remove adapter ``name`` and free its weights; the last one gone, the base is plain again."""
+        if name not in self._slots:
+            raise BackendError(f"unknown adapter {name!r} (loaded: {', '.join(self.adapter_dirs) or 'none'})")
+        slot = self._slots.pop(name)
+        del self.adapter_dirs[name]
+        if not self._slots:
+            self._model = self._model.unload()  # the LoRA layers out, the base modules back in place
+            self.active_adapter = None
+        else:
+            self._model.delete_adapter(slot)
+            if self.active_adapter == name:
+                self.set_adapter(next(iter(self._slots)))
+        self._info = None
+
+    def infer_with_adapter(self, requests: Sequence[BackendRequest], name: str | None) -> list[BackendResult]:
+        """``infer_batch`` with adapter ``name`` active, or the base alone (None). Not thread-safe: the
+        caller serialises (``model_server/shared_base.py`` holds the base's lock)."""
+        if name is None and self._slots:
+            with self._model.disable_adapter():
+                return self.infer_batch(requests)
+        if name is not None and name != self.active_adapter:
+            self.set_adapter(name)
+        return self.infer_batch(requests)
+
+    def parameters_held(self) -> int:
+        """Parameters in memory: the base's and every loaded adapter's."""
+        return sum(p.numel() for p in self.module.parameters())
 
     def set_adapter(self, name: str) -> None:
         if name not in self.adapter_dirs:

@@ -27,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from model_server.backends.base import Backend, BackendRequest, BackendResult
+from model_server.backends.base import GREEDY, Backend, BackendRequest, BackendResult, Sampling
 from model_server.metrics import ServerMetrics
 from model_server.shadow import ShadowTally
 from protos import pb
@@ -53,12 +53,23 @@ class Outcome(enum.StrEnum):
     ERROR = "error"  # the backend failed
 
 
+@dataclass(frozen=True, slots=True)
+class RequestOptions:
+    """What an HTTP request may ask beyond an Observation: a loaded version other than the active one,
+    sampling, a token limit. Carts never set these (their requests run greedy on the active version)."""
+
+    backend: Backend | None = None
+    sampling: Sampling = GREEDY
+    max_tokens: int | None = None
+
+
 @dataclass(slots=True)
 class _Pending:
     observation: pb.Observation
     reply: ReplyFn
     received: float
     deadline: float
+    options: RequestOptions | None = None
 
 
 class Engine:
@@ -159,12 +170,13 @@ class Engine:
             self._thread.join(timeout=5.0)
             self._thread = None
 
-    def submit(self, observation: pb.Observation, reply: ReplyFn) -> None:
+    def submit(self, observation: pb.Observation, reply: ReplyFn, options: RequestOptions | None = None) -> None:
         """Queue one request; ``reply`` is called exactly once (from the engine thread, or at once
-        from the caller's thread when the request is refused or supersedes nothing can take)."""
+        from the caller's thread when the request is refused or supersedes nothing can take). A batch
+        holds requests for one backend: ``options.backend``'s wait for a batch of their own."""
         now = time.monotonic()
         budget = observation.deadline_s if observation.deadline_s > 0 else 1.0
-        item = _Pending(observation, reply, now, now + budget)
+        item = _Pending(observation, reply, now, now + budget, options)
         refused = superseded = None
         with self._cond:
             if self._stopping:
@@ -212,11 +224,19 @@ class Engine:
                     if remaining <= 0:
                         break
                     self._cond.wait(remaining)
-            carts = list(self._waiting)[: self.max_batch_size]
+            oldest = next(iter(self._waiting.values()))
+            chosen = oldest.options.backend if oldest.options is not None else None
+            backend = chosen if chosen is not None else self._backend
+            carts = [c for c, item in self._waiting.items() if self._backend_of(item) is backend]
+            carts = carts[: self.max_batch_size]
             self._last_carts = set(carts)
-            backend, shadow = self._backend, self._shadow
+            shadow = self._shadow if chosen is None else None  # the shadow compares on carts' requests
             self._in_use = {id(backend)} | ({id(shadow)} if shadow is not None else set())
             return [self._waiting.pop(cart) for cart in carts], backend, shadow
+
+    def _backend_of(self, item: _Pending) -> Backend:
+        chosen = item.options.backend if item.options is not None else None
+        return chosen if chosen is not None else self._backend
 
     def _run(self) -> None:
         while True:
@@ -250,7 +270,11 @@ class Engine:
             except CodecError as exc:
                 self._answer(item, pb.DECISION_SERVER_ERROR, str(exc), Outcome.BAD_REQUEST)
                 continue
-            live.append((item, BackendRequest(image, Stage(stage), item.observation.instruction)))
+            options = item.options or RequestOptions()
+            request = BackendRequest(
+                image, Stage(stage), item.observation.instruction, options.sampling, options.max_tokens
+            )
+            live.append((item, request))
         if not live:
             return
         preprocessed = time.monotonic()

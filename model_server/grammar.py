@@ -101,8 +101,8 @@ class TokenGrammar:
             row = GrammarRow(matcher=matcher, state=self._start, max_tokens=limit, tokens=list(self.prefix_ids))
             if not matcher.consume_tokens(list(self.prefix_ids)):
                 row.done, row.error = True, f"the tokenizer's prefix tokens are refused: {matcher.get_error()}"
-            elif len(row.tokens) >= limit:
-                row.done, row.cut = True, True
+            elif len(row.tokens) >= limit:  # the limit falls inside the forced prefix
+                row.done, row.cut, row.tokens = True, True, row.tokens[:limit]
             rows.append(row)
         return GrammarBatch(self, rows)
 

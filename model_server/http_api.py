@@ -9,8 +9,19 @@ Routes:
   content is the decision in the model's output schema; ``bilivla`` in the body repeats it as
   structured fields with the model version and the server's timings. A format failure is a 200 whose
   ``bilivla.status`` is ``format_failure`` and whose content is the raw model text.
-* ``GET /v1/models``, ``GET /health`` (liveness), ``GET /ready`` (200 once the model is loaded and warmed
-  up, 503 "loading" before), ``GET /metrics``.
+  OpenAI's parameters do what they say or are refused: ``model`` picks a loaded version ("", the active
+  version's name or "name/version": the active one; another loaded "name/version" or unique version:
+  that one; anything else 404); ``n`` (≤ 8) choices, ``temperature``/``top_p``/``seed`` sample among the
+  tokens the decision grammar allows (greedy by default, the seed reproducible per choice as
+  seed + index); ``max_tokens`` / ``max_completion_tokens`` cut the completion (the forced prefix
+  counts) with finish_reason "length"; ``stream`` answers server-sent ``chat.completion.chunk`` events
+  and ``data: [DONE]`` — sent once the decision is complete (the backend does not yield tokens as they
+  come); ``response_format`` ``text`` or ``json_object`` (a decision is a JSON object). Any other
+  parameter with a value is a 400 naming it, as is sampling or ``max_tokens`` on a backend that
+  generates no tokens (the reference detector).
+* ``GET /v1/models`` (every loaded version, id "name/version"), ``GET /v1/models/{id}`` (404 if not
+  loaded), ``GET /health`` (liveness), ``GET /ready`` (200 once the model is loaded and warmed up, 503
+  "loading" before), ``GET /metrics``.
 
 Every error is OpenAI's shape, ``{"error": {"message": …, "type": …}}``, declared in the OpenAPI schema
 for each status: bad input is a 4xx that says what is wrong (400 bad image or message, 413 too large,
@@ -39,6 +50,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
+import json
 import time
 import uuid
 from collections.abc import Sequence
@@ -47,14 +59,16 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, StreamingResponse
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from model_server.backends.base import CUT_AT_MAX_TOKENS, Backend, Sampling
 from model_server.decision_schema import format_decision
-from model_server.engine import Engine
+from model_server.engine import Engine, RequestOptions
+from model_server.models import ModelHost, ref_of
 from protos import pb
 from services.codec import encode_jpeg
 from services.domain import Action, Stage, Target
@@ -64,6 +78,10 @@ MAX_BODY_BYTES = 8 * 1024 * 1024
 MAX_IMAGE_BYTES = 4 * 1024 * 1024
 MAX_IMAGE_PIXELS = 4096 * 4096
 MIN_TIMEOUT_S = 0.1
+MAX_CHOICES = 8
+MAX_COMPLETION_TOKENS = 4096
+# OpenAI parameters this server does not implement: accepted only without a value (null, false, 0, [], {}).
+_NOT_ASKED: tuple[object, ...] = (None, False, 0, [], {})
 # A validation error lists at most this many problems (a 10 000-item body would list 10 000).
 _MAX_PROBLEMS = 5
 
@@ -117,6 +135,16 @@ class ChatCompletionRequest(BaseModel):
     # Seconds the caller will wait; past it the request is answered 504 without model time. Below
     # MIN_TIMEOUT_S no inference plus HTTP round trip fits: a 422 that says so, not a certain 504.
     timeout_s: float = Field(default=5.0, ge=MIN_TIMEOUT_S, le=60, allow_inf_nan=False)
+    stream: bool = False
+    stream_options: dict[str, bool] | None = Field(default=None, description='{"include_usage": true}')
+    n: int = Field(default=1, ge=1, le=MAX_CHOICES)
+    temperature: float | None = Field(default=None, ge=0, le=2, allow_inf_nan=False)
+    top_p: float | None = Field(default=None, gt=0, le=1, allow_inf_nan=False)
+    seed: int | None = Field(default=None, ge=0, le=2**63 - 1)
+    max_tokens: int | None = Field(default=None, ge=1, le=MAX_COMPLETION_TOKENS)
+    max_completion_tokens: int | None = Field(default=None, ge=1, le=MAX_COMPLETION_TOKENS)
+    user: str | None = Field(default=None, max_length=256)
+    response_format: dict[str, Any] | None = Field(default=None, description='{"type": "text" | "json_object"}')
 
 
 class ErrorInfo(BaseModel):
@@ -138,7 +166,7 @@ class AssistantMessage(BaseModel):
 class Choice(BaseModel):
     index: int
     message: AssistantMessage
-    finish_reason: Literal["stop"]
+    finish_reason: Literal["stop", "length"]
 
 
 class Usage(BaseModel):
@@ -181,9 +209,9 @@ class ChatCompletion(BaseModel):
     object: Literal["chat.completion"]
     created: int
     model: str
-    choices: list[Choice] = Field(min_length=1, max_length=1)
+    choices: list[Choice] = Field(min_length=1, max_length=MAX_CHOICES)
     usage: Usage
-    bilivla: DecisionFields
+    bilivla: DecisionFields = Field(description="The first choice as structured fields")
 
 
 class Health(BaseModel):
@@ -219,8 +247,16 @@ def _error_body(message: str, status: int) -> dict[str, Any]:
 
 
 CHAT_RESPONSES: dict[int | str, dict[str, Any]] = {
-    200: {"model": ChatCompletion, "description": "A decision, or a format failure (``bilivla.status``)"},
-    400: _documented_error("The image or the messages are unusable: not a whole JPEG, no user message, …"),
+    200: {
+        "model": ChatCompletion,
+        "description": "A decision, or a format failure (``bilivla.status``); with ``stream``, server-sent chunks",
+        "content": {"text/event-stream": {"schema": {"type": "string"}}},
+    },
+    400: _documented_error(
+        "The image or the messages are unusable (not a whole JPEG, no user message, …), or a parameter this "
+        "server or the chosen version does not support"
+    ),
+    404: _documented_error("``model`` names no version loaded on this server"),
     413: _documented_error("The body, the image or its declared pixel count is over the server's limit"),
     415: _documented_error("The body is not JSON"),
     422: _documented_error("The body does not match the request schema"),
@@ -362,7 +398,22 @@ def _observation(body: ChatCompletionRequest) -> pb.Observation:
     )
 
 
-def _completion(decision: pb.Decision, model_name: str) -> dict[str, Any]:
+def _finish_reason(decision: pb.Decision) -> str:
+    return "length" if decision.error.startswith(CUT_AT_MAX_TOKENS) else "stop"
+
+
+def _completion(decisions: Sequence[pb.Decision], model_name: str) -> dict[str, Any]:
+    first = _completion_one(decisions[0], model_name)
+    choices = [_completion_one(d, model_name)["choices"][0] | {"index": i} for i, d in enumerate(decisions)]
+    usage = {
+        "prompt_tokens": sum(d.timings.prompt_tokens for d in decisions),
+        "completion_tokens": sum(d.timings.generated_tokens for d in decisions),
+    }
+    usage["total_tokens"] = usage["prompt_tokens"] + usage["completion_tokens"]
+    return first | {"choices": choices, "usage": usage}
+
+
+def _completion_one(decision: pb.Decision, model_name: str) -> dict[str, Any]:
     structured: dict[str, Any] = {
         "status": pb.DecisionStatus.Name(decision.status).removeprefix("DECISION_").lower(),
         "model": {"name": decision.model.name, "version": decision.model.version, "digest": decision.model.digest},
@@ -392,7 +443,13 @@ def _completion(decision: pb.Decision, model_name: str) -> dict[str, Any]:
         "object": "chat.completion",
         "created": int(time.time()),
         "model": model_name,
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
+        "choices": [
+            {
+                "index": 0,
+                "message": {"role": "assistant", "content": content},
+                "finish_reason": _finish_reason(decision),
+            }
+        ],
         "usage": {
             "prompt_tokens": decision.timings.prompt_tokens,
             "completion_tokens": decision.timings.generated_tokens,
@@ -434,7 +491,43 @@ def _http_error(exc: StarletteHTTPException) -> tuple[int, str]:
     return exc.status_code, str(exc.detail) or "bad request"
 
 
-def create_app(engine: Engine, registry: CollectorRegistry, ready: bool = True) -> FastAPI:
+def _stream(completion: dict[str, Any], include_usage: bool) -> list[str]:
+    """The completion as OpenAI's server-sent chunks: a role, the content, the finish per choice, then [DONE]."""
+    head = {"id": completion["id"], "object": "chat.completion.chunk", "created": completion["created"]}
+    head["model"] = completion["model"]
+    events = []
+    for choice in completion["choices"]:
+        index, content = choice["index"], choice["message"]["content"]
+        for delta, finish in (({"role": "assistant", "content": ""}, None), ({"content": content}, None)):
+            events.append(head | {"choices": [{"index": index, "delta": delta, "finish_reason": finish}]})
+        events.append(head | {"choices": [{"index": index, "delta": {}, "finish_reason": choice["finish_reason"]}]})
+    if include_usage:
+        events.append(head | {"choices": [], "usage": completion["usage"]})
+    return [f"data: {json.dumps(event)}\n\n" for event in events] + ["data: [DONE]\n\n"]
+
+
+def _unsupported(body: ChatCompletionRequest, backend: Backend) -> str | None:
+    """Why the request asks for something not served (the parameter named), or None."""
+    for name, value in (body.model_extra or {}).items():
+        if not any(value is v or (type(value) is type(v) and value == v) for v in _NOT_ASKED):
+            return f"unsupported parameter {name!r}: this server answers each request with decisions only"
+    if body.response_format is not None and body.response_format.get("type") not in ("text", "json_object"):
+        return "unsupported parameter 'response_format': only type text or json_object (a decision is a JSON object)"
+    if body.stream_options is not None and set(body.stream_options) - {"include_usage"}:
+        return "unsupported parameter 'stream_options': only include_usage"
+    if not backend.generates_tokens:
+        what = f"the {backend.name} backend ({ref_of(backend.model)}) generates no tokens"
+        if body.temperature:
+            return f"unsupported parameter 'temperature': {what}, it is deterministic"
+        for name in ("top_p", "seed", "max_tokens", "max_completion_tokens"):
+            if getattr(body, name) is not None:
+                return f"unsupported parameter {name!r}: {what}"
+    return None
+
+
+def create_app(
+    engine: Engine, registry: CollectorRegistry, ready: bool = True, host: ModelHost | None = None
+) -> FastAPI:
     app = FastAPI(title="BiliVLA model server", version="1", description=__doc__)
     app.state.ready = ready
     app.add_middleware(_BodyLimit, max_bytes=MAX_BODY_BYTES)
@@ -476,45 +569,79 @@ def create_app(engine: Engine, registry: CollectorRegistry, ready: bool = True) 
     async def metrics() -> PlainTextResponse:
         return PlainTextResponse(generate_latest(registry).decode(), media_type=CONTENT_TYPE_LATEST)
 
+    def loaded() -> dict[str, Backend]:
+        if host is not None:
+            return host.loaded()
+        return {ref_of(engine.backend.model): engine.backend}
+
+    def card(key: str, backend: Backend) -> ModelCard:
+        model = backend.model
+        return ModelCard(
+            id=key, object="model", created=0, owned_by="bilivla", version=model.version, digest=model.digest
+        )
+
+    def resolve(model: str) -> Backend:
+        found = host.resolve(model) if host is not None else None
+        if host is None and (not model or model in (engine.backend.model.name, ref_of(engine.backend.model))):
+            found = engine.backend
+        if found is None:
+            known = ", ".join(sorted(loaded()))
+            raise HTTPException(404, f"model {model!r} is not loaded on this server (loaded: {known})")
+        return found
+
     @app.get("/v1/models")
     async def models() -> ModelList:
-        model = engine.backend.model
-        card = ModelCard(
-            id=model.name,
-            object="model",
-            created=0,
-            owned_by="bilivla",
-            version=model.version,
-            digest=model.digest,
-        )
-        return ModelList(object="list", data=[card])
+        return ModelList(object="list", data=[card(k, b) for k, b in sorted(loaded().items())])
+
+    @app.get("/v1/models/{model_id:path}", responses={404: _documented_error("Not a loaded version")})
+    async def model(model_id: str) -> ModelCard:
+        found = loaded().get(model_id)
+        if found is None:
+            raise HTTPException(404, f"model {model_id!r} is not loaded on this server (loaded: {', '.join(loaded())})")
+        return card(model_id, found)
 
     @app.post("/v1/chat/completions", response_model=None, responses=CHAT_RESPONSES)
-    async def chat_completions(body: ChatCompletionRequest) -> dict[str, Any]:
+    async def chat_completions(body: ChatCompletionRequest) -> Any:
+        backend = resolve(body.model)
+        if (reason := _unsupported(body, backend)) is not None:
+            raise HTTPException(400, reason)
         try:
             observation = _observation(body)
         except ValueError as exc:  # Stage.parse
             raise HTTPException(400, str(exc)) from exc
         loop = asyncio.get_running_loop()
-        answer: asyncio.Future[pb.Decision] = loop.create_future()
+        answers: list[asyncio.Future[pb.Decision]] = [loop.create_future() for _ in range(body.n)]
 
-        def settle(decision: pb.Decision) -> None:
-            if not answer.done():  # the caller may have given up already
-                answer.set_result(decision)
+        def replier(answer: asyncio.Future[pb.Decision]) -> Any:
+            def settle(decision: pb.Decision) -> None:
+                if not answer.done():  # the caller may have given up already
+                    answer.set_result(decision)
 
-        def reply(decision: pb.Decision) -> None:
-            loop.call_soon_threadsafe(settle, decision)
+            return lambda decision: loop.call_soon_threadsafe(settle, decision)
 
-        engine.submit(observation, reply)
+        limit = body.max_completion_tokens or body.max_tokens
+        chosen = None if backend is engine.backend else backend
+        for index, answer in enumerate(answers):
+            seed = body.seed + index if body.seed is not None else None
+            sampling = Sampling(temperature=body.temperature or 0.0, top_p=body.top_p or 1.0, seed=seed)
+            choice = pb.Observation()
+            choice.CopyFrom(observation)
+            choice.cart_id = f"{observation.cart_id}-{index}"  # each choice its own request: none supersedes another
+            engine.submit(choice, replier(answer), RequestOptions(chosen, sampling, limit))
         try:
-            decision = await asyncio.wait_for(answer, body.timeout_s + 1.0)
+            decisions = await asyncio.wait_for(asyncio.gather(*answers), body.timeout_s + 1.0)
         except TimeoutError as exc:
             raise HTTPException(504, "no decision within the request's timeout") from exc
-        if decision.status == pb.DECISION_DEADLINE_EXCEEDED:
-            raise HTTPException(504, decision.error or "deadline passed before inference")
-        if decision.status == pb.DECISION_SERVER_ERROR:
-            code = 400 if "JPEG" in decision.error or "image" in decision.error else 503
-            raise HTTPException(code, decision.error)
-        return _completion(decision, engine.backend.model.name)
+        for decision in decisions:
+            if decision.status == pb.DECISION_DEADLINE_EXCEEDED:
+                raise HTTPException(504, decision.error or "deadline passed before inference")
+            if decision.status == pb.DECISION_SERVER_ERROR:
+                code = 400 if "JPEG" in decision.error or "image" in decision.error else 503
+                raise HTTPException(code, decision.error)
+        completion = _completion(decisions, ref_of(backend.model) if body.model else backend.model.name)
+        if body.stream:
+            include_usage = bool((body.stream_options or {}).get("include_usage"))
+            return StreamingResponse(iter(_stream(completion, include_usage)), media_type="text/event-stream")
+        return completion
 
     return app

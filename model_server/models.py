@@ -68,6 +68,7 @@ class VersionedBackend(Backend):
         self.inner = inner
         self.manifest = manifest
         self.name = inner.name
+        self.generates_tokens = inner.generates_tokens
         self._info = ModelInfo(manifest.name, manifest.version, manifest.digest)
 
     @property
@@ -261,6 +262,25 @@ class ModelHost:
         outcome = status.message if status.ok else f"refused: {status.error}"
         log.info("model %s %s asked by %s: %s", op, command.version or "-", who, outcome)
         return status
+
+    # --- what the OpenAI API serves -------------------------------------------------------------
+
+    def loaded(self) -> dict[str, Backend]:
+        """Every loaded version by "name/version" (the active one among them)."""
+        with self._lock:
+            return {key: loaded.backend for key, loaded in self._loaded.items()}
+
+    def resolve(self, model: str) -> Backend | None:
+        """The loaded version a request's ``model`` names: "" or the active version's name → the active
+        one; "name/version" or a version loaded once; None when nothing loaded answers to it."""
+        active = self.engine.backend
+        if not model or model == active.model.name or model == ref_of(active.model):
+            return active
+        loaded = self.loaded()
+        if model in loaded:
+            return loaded[model]
+        matches = [backend for key, backend in loaded.items() if key.split("/", 1)[1] == model]
+        return matches[0] if len(matches) == 1 else None
 
     # --- operations (under the lock) ------------------------------------------------------------
 

@@ -95,7 +95,7 @@ class ModelServer:
                 tls_hint="http_tls_cert and http_tls_key",
                 token_hint="api_token or admin_token (or BILIVLA_ADMIN_TOKEN)",
             )
-            app = create_app(self.engine, self.registry, ready=False)
+            app = create_app(self.engine, self.registry, ready=False, host=self.host)
             failures = self.metrics.auth_failures
 
             def counter(route: str) -> Callable[[str], None]:

@@ -37,7 +37,9 @@ def test_openai_client_gets_a_decision(server: str) -> None:
 
     client = OpenAI(base_url=f"{server}/v1", api_key="unused", max_retries=0)
     models = client.models.list()
-    assert [m.id for m in models.data] == ["reference-detector"]
+    # One card per loaded version, its id "name/version" (the reference detector is the only one here).
+    assert [m.id.split("/")[0] for m in models.data] == ["reference-detector"]
+    assert client.models.retrieve(models.data[0].id).id == models.data[0].id
     completion = client.chat.completions.create(
         model="reference-detector",
         messages=[

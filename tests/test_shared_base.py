@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -83,7 +84,7 @@ def host(work: Work) -> Iterator[ModelHost]:
         loaded.unload()
 
 
-def command(op: int, version: str = "", **fields: object) -> pb.ModelCommand:
+def command(op: int, version: str = "", **fields: Any) -> pb.ModelCommand:
     return pb.ModelCommand(op=op, version=version, requested_by="pytest", **fields)
 
 

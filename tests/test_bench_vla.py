@@ -123,3 +123,12 @@ def test_gpu_script_small_config_on_cpu(tmp_path: Path) -> None:
         assert setting["latency"]["p50_ms"] > 0
     assert set(results["targets"]) == {"p50_ms_at_1_cart"}
     assert results["profile"]["forward_passes"]["1"] > 1
+
+
+def test_8b_architecture_with_the_real_tokenizer_keeps_the_published_count(tmp_path: Path) -> None:
+    """The GPU script's 8B checkpoint takes Qwen3's real tokenizer: its special-token ids, the same count."""
+    init_tiny(tmp_path, tokenizer_dir=gpu_decision_latency.DEFAULT_TOKENIZER)
+    config = gpu_decision_latency.model_config("qwen3-vl-8b", tmp_path)
+    model = gpu_decision_latency.build_random_model(config, "meta", torch.bfloat16, seed=0)
+    assert gpu_decision_latency.parameter_count(model) == gpu_decision_latency.QWEN3_VL_8B_PARAMETERS
+    assert config.image_token_id == 151655  # <|image_pad|> of the real vocabulary

@@ -125,3 +125,31 @@ def test_bin_weights_are_refused(tmp_path: Path) -> None:
     (tmp_path / "pytorch_model.bin").write_bytes(b"\0")
     with pytest.raises(BackendError, match=r"no \.safetensors.*pytorch_model\.bin"):
         QwenVLBackend(str(tmp_path)).load()
+
+
+def test_a_checkpoint_in_the_published_layout_is_served(tmp_path: Path) -> None:
+    """Qwen3-VL-8B-Instruct's layout: sharded safetensors with model.safetensors.index.json, the chat
+    template only in chat_template.json (as the published snapshot has it)."""
+    import json
+
+    init_tiny(tmp_path / "single", seed=0)
+    published = tmp_path / "published"
+    model = Qwen3VLForConditionalGeneration.from_pretrained(tmp_path / "single", local_files_only=True)
+    model.save_pretrained(published, safe_serialization=True, max_shard_size="200KB")
+    for name in ("tokenizer.json", "tokenizer_config.json", "preprocessor_config.json"):
+        shutil.copy2(tmp_path / "single" / name, published / name)
+    config = json.loads((published / "tokenizer_config.json").read_text())
+    template = config.pop("chat_template", None) or (tmp_path / "single" / "chat_template.jinja").read_text()
+    (published / "tokenizer_config.json").write_text(json.dumps(config))
+    (published / "chat_template.json").write_text(json.dumps({"chat_template": template}))
+    shards = sorted(published.glob("model-*.safetensors"))
+    assert len(shards) >= 3 and (published / "model.safetensors.index.json").is_file()
+    assert not (published / "chat_template.jinja").exists()
+    backend = QwenVLBackend(str(published), device="cpu")
+    backend.load()
+    single = QwenVLBackend(str(tmp_path / "single"), device="cpu")
+    single.load()
+    request = requests_for(frames(2, seed=6))
+    assert [r.raw_output for r in backend.infer_batch(request)] == [r.raw_output for r in single.infer_batch(request)]
+    assert backend._model.config._attn_implementation == "sdpa"
+    assert backend.module.device.type == "cpu"

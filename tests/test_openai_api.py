@@ -18,12 +18,12 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from transformers import Qwen3VLForConditionalGeneration
 
 from model_server.backends.tiny_qwen import init_tiny, save_tiny_adapter
+from model_server.config import ServerConfig
 from model_server.decision_schema import ParsedDecision, parse_decision
 from model_server.registry import pack
 from model_server.server import ModelServer
 from protos import pb
 from services.codec import encode_jpeg
-from services.config import ServerConfig
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
 

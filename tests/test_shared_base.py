@@ -28,12 +28,12 @@ from model_server.backends.base import BackendRequest
 from model_server.backends.qwen_vl import QwenVLBackend
 from model_server.backends.tiny_qwen import init_tiny, save_tiny_adapter
 from model_server.engine import Engine
+from model_server.metrics import ServerMetrics
 from model_server.models import AdminError, ModelHost, check_free_memory, open_version
 from model_server.registry import Registry, RegistryError, pack
 from model_server.shared_base import BasePool
 from protos import pb
 from services.domain import Stage
-from services.metrics import ServerMetrics
 
 pytestmark = pytest.mark.timeout(240)
 

@@ -34,7 +34,8 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 
-from bench.throughput import cart_frames, pct, platform_info  # noqa: E402
+from bench.stats import summary_ms  # noqa: E402
+from bench.throughput import cart_frames, platform_info  # noqa: E402
 from model_server.backends.base import BackendRequest  # noqa: E402
 from model_server.backends.qwen_vl import QwenVLBackend  # noqa: E402
 from model_server.backends.tiny_qwen import init_tiny  # noqa: E402
@@ -49,9 +50,7 @@ BATCH_SIZES = (1, 4, 8)
 
 
 def _summary(per_decision_s: list[float], passes: list[int] | None = None) -> dict[str, Any]:
-    ms = [v * 1000 for v in per_decision_s]
-    out: dict[str, Any] = {"batches": len(ms), "p50_ms": round(pct(ms, 50), 4), "p99_ms": round(pct(ms, 99), 4)}
-    out["max_ms"] = round(max(ms), 4)
+    out: dict[str, Any] = summary_ms(per_decision_s)
     if passes:
         out["forward_passes_per_decision"] = round(sum(passes) / len(passes), 2)
     return out

@@ -20,6 +20,7 @@ are sent; its results are only compared (``ShadowTally``), never returned.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import logging
 import threading
@@ -38,6 +39,7 @@ from services.wire import PB_TO_STAGE, TARGET_TO_PB, action_to_pb, box_to_pb
 log = logging.getLogger(__name__)
 
 ReplyFn = Callable[[pb.Decision], None]
+TextFn = Callable[[str], None]
 
 
 class Outcome(enum.StrEnum):
@@ -56,11 +58,15 @@ class Outcome(enum.StrEnum):
 @dataclass(frozen=True, slots=True)
 class RequestOptions:
     """What an HTTP request may ask beyond an Observation: a loaded version other than the active one,
-    sampling, a token limit. Carts never set these (their requests run greedy on the active version)."""
+    sampling, a token limit, the text as it is decoded. Carts never set these (their requests run greedy
+    on the active version, and their decision comes whole)."""
 
     backend: Backend | None = None
     sampling: Sampling = GREEDY
     max_tokens: int | None = None
+    # Called from the engine's thread with each new piece of the completion's text while the backend decodes
+    # (``BackendRequest.on_text``), before ``reply``; an exception in it is logged, never stops the batch.
+    on_text: TextFn | None = None
 
 
 @dataclass(slots=True)
@@ -272,7 +278,12 @@ class Engine:
                 continue
             options = item.options or RequestOptions()
             request = BackendRequest(
-                image, Stage(stage), item.observation.instruction, options.sampling, options.max_tokens
+                image,
+                Stage(stage),
+                item.observation.instruction,
+                options.sampling,
+                options.max_tokens,
+                _guarded(options.on_text, item.observation.cart_id),
             )
             live.append((item, request))
         if not live:
@@ -321,8 +332,8 @@ class Engine:
         self, shadow: Backend, live: list[tuple[_Pending, BackendRequest]], results: list[BackendResult]
     ) -> None:
         tally = self.shadow_tally
-        try:
-            shadowed = shadow.infer_batch([request for _, request in live])
+        try:  # the shadow's text is compared, never streamed to the requests' callers
+            shadowed = shadow.infer_batch([dataclasses.replace(request, on_text=None) for _, request in live])
         except Exception:
             log.exception("shadow backend %s failed on a batch of %d", shadow.name, len(live))
             shadowed = None
@@ -375,3 +386,24 @@ class Engine:
             item.reply(decision)
         except Exception:  # a front end that cannot deliver must not stop the engine
             log.exception("could not deliver the decision for %s/%d", decision.cart_id, decision.seq)
+
+
+def _guarded(on_text: TextFn | None, cart: str) -> TextFn | None:
+    """``on_text`` such that a front end that cannot deliver a piece of text (its caller gone, its loop
+    closed) logs it once and stops streaming that request, leaving the batch, and every other request in
+    it, to go on."""
+    if on_text is None:
+        return None
+    failed = False
+
+    def deliver(text: str) -> None:
+        nonlocal failed
+        if failed:
+            return
+        try:
+            on_text(text)
+        except Exception:
+            failed = True
+            log.exception("could not stream text for %s: no more of it is sent", cart)
+
+    return deliver

@@ -15,10 +15,12 @@ Routes:
   tokens the decision grammar allows (greedy by default, the seed reproducible per choice as
   seed + index); ``max_tokens`` / ``max_completion_tokens`` cut the completion (the forced prefix
   counts) with finish_reason "length"; ``stream`` answers server-sent ``chat.completion.chunk`` events
-  and ``data: [DONE]`` — sent once the decision is complete (the backend does not yield tokens as they
-  come); ``response_format`` ``text`` or ``json_object`` (a decision is a JSON object). Any other
-  parameter with a value is a 400 naming it, as is sampling or ``max_tokens`` on a backend that
-  generates no tokens (the reference detector).
+  as the decoder produces the text (qwen-vl: a piece per decoding step, the scaffold the grammar forces
+  arriving with the token before it; the reference detector, which has no tokens, sends its decision as
+  one piece), each choice's last chunk carrying ``bilivla``, then ``data: [DONE]``; a failure after the
+  first chunk is an ``error`` event; ``response_format`` ``text`` or ``json_object`` (a decision is a
+  JSON object). Any other parameter with a value is a 400 naming it, as is sampling or ``max_tokens``
+  on a backend that generates no tokens (the reference detector).
 * ``GET /v1/models`` (every loaded version, id "name/version"), ``GET /v1/models/{id}`` (404 if not
   loaded), ``GET /health`` (liveness), ``GET /ready`` (200 once the model is loaded and warmed up, 503
   "loading" before), ``GET /metrics``.
@@ -53,7 +55,8 @@ import binascii
 import json
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -491,19 +494,100 @@ def _http_error(exc: StarletteHTTPException) -> tuple[int, str]:
     return exc.status_code, str(exc.detail) or "bad request"
 
 
-def _stream(completion: dict[str, Any], include_usage: bool) -> list[str]:
-    """The completion as OpenAI's server-sent chunks: a role, the content, the finish per choice, then [DONE]."""
-    head = {"id": completion["id"], "object": "chat.completion.chunk", "created": completion["created"]}
-    head["model"] = completion["model"]
-    events = []
-    for choice in completion["choices"]:
-        index, content = choice["index"], choice["message"]["content"]
-        for delta, finish in (({"role": "assistant", "content": ""}, None), ({"content": content}, None)):
-            events.append(head | {"choices": [{"index": index, "delta": delta, "finish_reason": finish}]})
-        events.append(head | {"choices": [{"index": index, "delta": {}, "finish_reason": choice["finish_reason"]}]})
+@dataclass(frozen=True, slots=True)
+class _Event:
+    """What the engine sent for choice ``index``: a piece of its text, or its decision (the last event)."""
+
+    index: int
+    text: str = ""
+    decision: pb.Decision | None = None
+
+
+class _Events:
+    """The engine's callbacks (its thread) for one request, delivered in order on the event loop."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, timeout_s: float) -> None:
+        self._loop = loop
+        self._queue: asyncio.Queue[_Event] = asyncio.Queue()
+        self._deadline = loop.time() + timeout_s
+
+    def _put(self, event: _Event) -> None:
+        self._loop.call_soon_threadsafe(self._queue.put_nowait, event)
+
+    def text_sink(self, index: int) -> Callable[[str], None]:
+        return lambda text: self._put(_Event(index, text=text))
+
+    def decision_sink(self, index: int) -> Callable[[pb.Decision], None]:
+        return lambda decision: self._put(_Event(index, decision=decision))
+
+    async def next(self) -> _Event:
+        """The next event; ``HTTPException`` 504 once the request's time is up."""
+        try:
+            return await asyncio.wait_for(self._queue.get(), max(0.0, self._deadline - self._loop.time()))
+        except TimeoutError as exc:
+            raise HTTPException(504, "no decision within the request's timeout") from exc
+
+
+def _check_decision(decision: pb.Decision) -> None:
+    """Raise the HTTP error of a decision that is not an answer (expired, refused, the backend failed)."""
+    if decision.status == pb.DECISION_DEADLINE_EXCEEDED:
+        raise HTTPException(504, decision.error or "deadline passed before inference")
+    if decision.status == pb.DECISION_SERVER_ERROR:
+        code = 400 if "JPEG" in decision.error or "image" in decision.error else 503
+        raise HTTPException(code, decision.error)
+
+
+def _sse(event: dict[str, Any]) -> str:
+    return f"data: {json.dumps(event)}\n\n"
+
+
+async def _stream(events: _Events, first: _Event, n: int, model_name: str, include_usage: bool) -> AsyncIterator[str]:
+    """OpenAI's server-sent chunks, as the engine produces them: each choice's role, its text piece by piece
+    while it is decoded (a backend without tokens: the whole text with its decision), its finish (with the
+    decision's ``bilivla`` fields), the usage if asked, then ``[DONE]``. A failure after the first chunk is
+    an ``error`` event (the official client raises it), and the stream ends there."""
+    head = {"id": f"chatcmpl-{uuid.uuid4().hex}", "object": "chat.completion.chunk", "created": int(time.time())}
+    head["model"] = model_name
+
+    def chunk(index: int, delta: dict[str, Any], finish: str | None = None, **extra: Any) -> str:
+        return _sse(head | {"choices": [{"index": index, "delta": delta, "finish_reason": finish}]} | extra)
+
+    for index in range(n):
+        yield chunk(index, {"role": "assistant", "content": ""})
+    sent = [""] * n
+    decisions: dict[int, pb.Decision] = {}
+    event = first
+    while True:
+        if event.decision is None:
+            sent[event.index] += event.text
+            yield chunk(event.index, {"content": event.text})
+        else:
+            try:
+                _check_decision(event.decision)
+            except HTTPException as exc:
+                yield _sse(_error_body(str(exc.detail), exc.status_code))
+                return
+            decisions[event.index] = event.decision
+            answer = _completion_one(event.decision, model_name)
+            content, streamed = answer["choices"][0]["message"]["content"], sent[event.index]
+            if not content.startswith(streamed):  # by construction never: the pieces are the decoded text
+                yield _sse(_error_body("the streamed text is not the decision's: discard it", 500))
+                return
+            if len(content) > len(streamed):
+                yield chunk(event.index, {"content": content[len(streamed) :]})
+            finish = answer["choices"][0]["finish_reason"]
+            yield chunk(event.index, {}, finish, bilivla=answer["bilivla"])
+            if len(decisions) == n:
+                break
+        try:
+            event = await events.next()
+        except HTTPException as exc:
+            yield _sse(_error_body(str(exc.detail), exc.status_code))
+            return
     if include_usage:
-        events.append(head | {"choices": [], "usage": completion["usage"]})
-    return [f"data: {json.dumps(event)}\n\n" for event in events] + ["data: [DONE]\n\n"]
+        usage = _completion([decisions[i] for i in range(n)], model_name)["usage"]
+        yield _sse(head | {"choices": [], "usage": usage})
+    yield "data: [DONE]\n\n"
 
 
 def _unsupported(body: ChatCompletionRequest, backend: Backend) -> str | None:
@@ -609,39 +693,33 @@ def create_app(
             observation = _observation(body)
         except ValueError as exc:  # Stage.parse
             raise HTTPException(400, str(exc)) from exc
-        loop = asyncio.get_running_loop()
-        answers: list[asyncio.Future[pb.Decision]] = [loop.create_future() for _ in range(body.n)]
-
-        def replier(answer: asyncio.Future[pb.Decision]) -> Any:
-            def settle(decision: pb.Decision) -> None:
-                if not answer.done():  # the caller may have given up already
-                    answer.set_result(decision)
-
-            return lambda decision: loop.call_soon_threadsafe(settle, decision)
-
+        events = _Events(asyncio.get_running_loop(), body.timeout_s + 1.0)
         limit = body.max_completion_tokens or body.max_tokens
         chosen = None if backend is engine.backend else backend
-        for index, answer in enumerate(answers):
+        for index in range(body.n):
             seed = body.seed + index if body.seed is not None else None
             sampling = Sampling(temperature=body.temperature or 0.0, top_p=body.top_p or 1.0, seed=seed)
             choice = pb.Observation()
             choice.CopyFrom(observation)
             choice.cart_id = f"{observation.cart_id}-{index}"  # each choice its own request: none supersedes another
-            engine.submit(choice, replier(answer), RequestOptions(chosen, sampling, limit))
-        try:
-            decisions = await asyncio.wait_for(asyncio.gather(*answers), body.timeout_s + 1.0)
-        except TimeoutError as exc:
-            raise HTTPException(504, "no decision within the request's timeout") from exc
-        for decision in decisions:
-            if decision.status == pb.DECISION_DEADLINE_EXCEEDED:
-                raise HTTPException(504, decision.error or "deadline passed before inference")
-            if decision.status == pb.DECISION_SERVER_ERROR:
-                code = 400 if "JPEG" in decision.error or "image" in decision.error else 503
-                raise HTTPException(code, decision.error)
-        completion = _completion(decisions, ref_of(backend.model) if body.model else backend.model.name)
+            on_text = events.text_sink(index) if body.stream else None
+            engine.submit(choice, events.decision_sink(index), RequestOptions(chosen, sampling, limit, on_text))
+        model_name = ref_of(backend.model) if body.model else backend.model.name
         if body.stream:
+            # The status is decided by the first event: a refusal before any text is still an HTTP error.
+            first = await events.next()
+            if first.decision is not None:
+                _check_decision(first.decision)
             include_usage = bool((body.stream_options or {}).get("include_usage"))
-            return StreamingResponse(iter(_stream(completion, include_usage)), media_type="text/event-stream")
-        return completion
+            chunks = _stream(events, first, body.n, model_name, include_usage)
+            return StreamingResponse(chunks, media_type="text/event-stream")
+        decisions: dict[int, pb.Decision] = {}
+        while len(decisions) < body.n:
+            event = await events.next()
+            if event.decision is not None:
+                decisions[event.index] = event.decision
+        for decision in decisions.values():
+            _check_decision(decision)
+        return _completion([decisions[i] for i in range(body.n)], model_name)
 
     return app

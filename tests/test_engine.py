@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import numpy as np
@@ -13,7 +14,7 @@ from prometheus_client import CollectorRegistry
 
 from edge_agent.inference import InferenceClient
 from model_server.backends.base import Backend, BackendRequest, BackendResult, ModelInfo
-from model_server.engine import Engine
+from model_server.engine import Engine, RequestOptions
 from model_server.metrics import ServerMetrics
 from model_server.zenoh_frontend import ZenohFrontend
 from protos import pb
@@ -398,3 +399,55 @@ def test_closed_loop_carts_are_batched_together() -> None:
     engine.stop()
     assert all(d.status == pb.DECISION_OK for d in answered)
     assert backend.batches[1:10] == [2] * 9, backend.batches
+
+
+class SpeakingBackend(ScriptedBackend):
+    """Sends each request's text in two pieces through ``on_text`` before its result, as a decoder does."""
+
+    def __init__(self, version: str) -> None:
+        super().__init__()
+        self.version = version
+
+    @property
+    def model(self) -> ModelInfo:
+        return ModelInfo("speaking", self.version, "d1ce")
+
+    def infer_batch(self, requests: Sequence[BackendRequest]) -> list[BackendResult]:
+        for request in requests:
+            if request.on_text is not None:
+                request.on_text("{")
+                request.on_text(f"{self.version}}}")
+        return super().infer_batch(requests)
+
+
+def test_text_streams_to_its_request_only_from_the_active_version_and_a_failing_sink_stops_nothing(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A request's text callback hears its own pieces, before its decision, from the version that answers;
+    the shadow's text goes nowhere; a callback that raises is logged once and its batch goes on."""
+    registry = CollectorRegistry()
+    active, shadow = SpeakingBackend("1"), SpeakingBackend("2")
+    engine = _engine(active, registry)
+    engine.set_shadow(shadow)
+    events: list[tuple[str, str]] = []
+    answered = threading.Semaphore(0)
+
+    def broken(_text: str) -> None:
+        raise RuntimeError("the HTTP loop is closed")
+
+    def reply(cart: str) -> Callable[[pb.Decision], None]:
+        return lambda decision: (events.append((cart, f"decision {decision.status}")), answered.release())
+
+    with caplog.at_level(logging.ERROR, logger="model_server.engine"):
+        for cart, sink in (("cart-s", lambda text: events.append(("cart-s", text))), ("cart-b", broken)):
+            engine.submit(_observation(1, 2.0, cart), reply(cart), RequestOptions(on_text=sink))
+        assert answered.acquire(timeout=5) and answered.acquire(timeout=5)
+        end = time.monotonic() + 5
+        while shadow.calls < 2 and time.monotonic() < end:  # the shadow runs after the replies
+            time.sleep(0.01)
+        engine.stop()
+    assert shadow.calls == 2
+    assert [text for cart, text in events if cart == "cart-s"] == ["{", "1}", f"decision {pb.DECISION_OK}"]
+    assert [text for cart, text in events if cart == "cart-b"] == [f"decision {pb.DECISION_OK}"]
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "ok"}) == 2
+    assert [r.getMessage() for r in caplog.records] == ["could not stream text for cart-b: no more of it is sent"]

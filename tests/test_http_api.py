@@ -32,6 +32,20 @@ def _frame_b64() -> str:
     return base64.b64encode(encode_jpeg(image)).decode()
 
 
+def _messages() -> list[dict[str, object]]:
+    from services.domain import Stage
+
+    return [
+        {
+            "role": "user",
+            "content": [
+                {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{_frame_b64()}"}},
+                {"type": "text", "text": Stage.ENTRY_NAVIGATION.instruction},
+            ],
+        }
+    ]
+
+
 def test_openai_client_gets_a_decision(server: str) -> None:
     from openai import OpenAI
 
@@ -42,18 +56,7 @@ def test_openai_client_gets_a_decision(server: str) -> None:
     assert client.models.retrieve(models.data[0].id).id == models.data[0].id
     completion = client.chat.completions.create(
         model="reference-detector",
-        messages=[
-            {
-                "role": "user",
-                "content": [
-                    {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{_frame_b64()}"}},
-                    {
-                        "type": "text",
-                        "text": "Align the view with the duodenal papilla and advance to the papillary orifice.",
-                    },
-                ],
-            }
-        ],
+        messages=_messages(),  # type: ignore[arg-type]
         extra_body={"stage": "entry"},
     )
     content = completion.choices[0].message.content
@@ -64,6 +67,21 @@ def test_openai_client_gets_a_decision(server: str) -> None:
     extra = completion.model_extra or {}
     assert extra["bilivla"]["status"] == "ok" and extra["bilivla"]["action"] == parsed.action.value
     assert extra["bilivla"]["model"]["name"] == "reference-detector"
+
+
+def test_a_backend_without_tokens_streams_its_decision_as_one_piece(server: str) -> None:
+    from openai import OpenAI
+
+    client = OpenAI(base_url=f"{server}/v1", api_key="unused", max_retries=0)
+    messages = _messages()
+    whole = client.chat.completions.create(model="", messages=messages, extra_body={"stage": "entry"})  # type: ignore[arg-type]
+    chunks = list(
+        client.chat.completions.create(model="", messages=messages, stream=True, extra_body={"stage": "entry"})  # type: ignore[arg-type]
+    )
+    pieces = [c.choices[0].delta.content for c in chunks if c.choices and c.choices[0].delta.content]
+    assert pieces == [whole.choices[0].message.content]  # the detector has no tokens to send one by one
+    assert [c.choices[0].finish_reason for c in chunks][-1] == "stop"
+    assert (chunks[-1].model_extra or {})["bilivla"]["status"] == "ok"
 
 
 def test_health_ready_metrics(server: str) -> None:

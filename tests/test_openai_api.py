@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import os
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -74,21 +75,39 @@ def _is_decision(text: str | None) -> bool:
     return isinstance(parse_decision(text or ""), ParsedDecision)
 
 
-def test_stream_yields_chunks_that_make_the_decision(client: openai.OpenAI) -> None:
-    chunks = list(
-        client.chat.completions.create(
-            model="bilivla/1.0",
-            messages=MESSAGES,
-            stream=True,
-            stream_options={"include_usage": True},
-            extra_body=STAGE,
-        )
+def test_stream_sends_the_text_while_it_is_decoded(client: openai.OpenAI) -> None:
+    """The chunks come as the grammar decoder produces the text: about one piece per decoding step for each
+    choice, adding up to what the same request answers unstreamed, and the first piece in the client's
+    hands before the server had decoded the last token."""
+    whole = client.chat.completions.create(model="bilivla/1.0", messages=MESSAGES, n=2, extra_body=STAGE)
+    arrivals: list[tuple[float, Any]] = []
+    sent = time.monotonic()
+    stream = client.chat.completions.create(
+        model="bilivla/1.0",
+        messages=MESSAGES,
+        n=2,
+        stream=True,
+        stream_options={"include_usage": True},
+        extra_body=STAGE,
     )
-    assert len(chunks) >= 3 and all(c.object == "chat.completion.chunk" for c in chunks)
-    text = "".join(c.choices[0].delta.content or "" for c in chunks if c.choices)
-    assert _is_decision(text), text
-    assert [c.choices[0].finish_reason for c in chunks if c.choices][-1] == "stop"
-    assert chunks[-1].usage is not None and chunks[-1].usage.completion_tokens > 0
+    for chunk in stream:
+        arrivals.append((time.monotonic(), chunk))
+    assert all(c.object == "chat.completion.chunk" for _, c in arrivals)
+    for index in (0, 1):
+        mine = [(t, c) for t, c in arrivals if c.choices and c.choices[0].index == index]
+        pieces = [(t, c.choices[0].delta.content) for t, c in mine if c.choices[0].delta.content]
+        text = "".join(piece for _, piece in pieces)
+        assert text == whole.choices[index].message.content and _is_decision(text), text
+        finish = [c for _, c in mine if c.choices[0].finish_reason]
+        assert len(finish) == 1 and finish[0].choices[0].finish_reason == "stop"
+        timings = finish[0].model_extra["bilivla"]["timings"]
+        assert timings["forward_passes"] > 2, timings
+        assert len(pieces) >= timings["forward_passes"] // 2, pieces  # about one piece per decoding step
+        # The server's decoding ended (its monotonic clock is this host's) no earlier than this: it received
+        # the request after `sent` and then spent these on it. Text sent once decoded would arrive later.
+        decoded_by = sent + sum(timings[k] for k in ("queue_s", "preprocess_s", "prefill_s", "decode_s"))
+        assert pieces[0][0] < decoded_by, (pieces[0][0] - decoded_by, timings)
+    assert arrivals[-1][1].usage is not None and arrivals[-1][1].usage.completion_tokens > 0
 
 
 def test_n_samples_under_the_grammar_and_the_seed_repeats(client: openai.OpenAI) -> None:

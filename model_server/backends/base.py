@@ -11,7 +11,7 @@ from __future__ import annotations
 import difflib
 import importlib
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +56,10 @@ class BackendRequest:
     sampling: Sampling = GREEDY
     # At most this many completion tokens (the forced prefix counts); None: the backend's own bound.
     max_tokens: int | None = None
+    # Called with each new piece of the completion's text as the decoder produces it (HTTP streaming), from
+    # the thread running the batch; the pieces add up to ``raw_output``. A backend that generates no tokens
+    # never calls it (its whole text comes with the result).
+    on_text: Callable[[str], None] | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,8 @@ leaves no choice about) its tokens are appended to the next forward pass instead
 each; where it branches (target, digits, action) only tokens the grammar allows can be chosen, greedily
 or sampled (``BackendRequest.sampling``). The forced prefix ``{"target":"`` is part of the prefill. A
 batch is left-padded; rows advance by chunks of different lengths, so positions (M-RoPE) are given
-explicitly from each row's real-token count, and padding inside a chunk is masked out.
+explicitly from each row's real-token count, and padding inside a chunk is masked out. A request with
+``on_text`` is sent the text of each step's tokens as soon as the grammar has taken them (HTTP streaming).
 
 Raises ``BackendError`` when the checkpoint cannot be loaded (missing directory, no safetensors, no chat
 template, a tokenizer llguidance cannot read).
@@ -377,8 +378,10 @@ class QwenVLBackend(Backend):
         stats.grammar_cpu_s += time.process_time() - grammar_started
         generators = [_generator(r.sampling) for r in requests]
         real_lengths = [len(ids) for ids, _ in encoded]
+        streamed = [""] * len(requests)  # the text each streaming row has been sent so far
         while True:
             chunks = self._grammar_step(batch, logits, requests, generators, stats)
+            self._stream(batch, requests, streamed)
             if batch.done:
                 break
             length = max(len(c) for c in chunks)
@@ -405,6 +408,20 @@ class QwenVLBackend(Backend):
         stats.generated_tokens = [len(row.tokens) for row in batch.rows]
         self.last_stats = stats
         return [self._result(batch, i, self._row_stats(stats, i)) for i in range(len(requests))]
+
+    def _stream(self, batch: GrammarBatch, requests: Sequence[BackendRequest], streamed: list[str]) -> None:
+        """Send each streaming row the text its newest tokens add (decoded as ``raw_output`` will be, so the
+        pieces add up to it; a character whose bytes are not all decoded yet waits for the next step)."""
+        for index, request in enumerate(requests):
+            if request.on_text is None:
+                continue
+            text = str(self.tokenizer.decode(batch.rows[index].tokens))
+            done = batch.rows[index].done
+            if not done:
+                text = text.removesuffix("\ufffd")
+            if text.startswith(streamed[index]) and len(text) > len(streamed[index]):
+                request.on_text(text[len(streamed[index]) :])
+                streamed[index] = text
 
     @staticmethod
     def _row_stats(stats: DecodeStats, index: int) -> InferenceStats:

@@ -67,3 +67,10 @@ class ServerMetrics:
         for route in ("inference", "admin"):  # series at 0 from the start, so increase() sees the first
             for reason in ("missing", "wrong"):
                 self.auth_failures.labels(route=route, reason=reason)
+        self.model_operations = Counter(
+            "bilivla_server_model_operations_total",
+            "Model-version operations that change something (load, activate, rollback, unload, shadow) by outcome: "
+            "ok, refused (the reason is in the reply and the log).",
+            ["operation", "outcome"],
+            registry=registry,
+        )

@@ -138,8 +138,10 @@ def weight_bytes(manifest: Manifest, root: Path, bases: BasePool | None) -> int:
     """Bytes of the safetensors the version would add to memory: its adapter's, and its base's unless
     ``bases`` already holds that base."""
     base = base_dir(manifest, root)
-    held = bases is not None and base is not None and any(
-        Path(b.model_dir).resolve() == base.resolve() for b in bases.bases()
+    held = (
+        bases is not None
+        and base is not None
+        and any(Path(b.model_dir).resolve() == base.resolve() for b in bases.bases())
     )
     version_dir = Path(root) / manifest.name / manifest.version
     total = 0
@@ -261,6 +263,7 @@ class ModelHost:
             status = self._status(ok=False, error=f"{op} failed: {type(exc).__name__}: {exc}")
         outcome = status.message if status.ok else f"refused: {status.error}"
         log.info("model %s %s asked by %s: %s", op, command.version or "-", who, outcome)
+        self.engine.metrics.model_operations.labels(operation=op, outcome="ok" if status.ok else "refused").inc()
         return status
 
     # --- what the OpenAI API serves -------------------------------------------------------------

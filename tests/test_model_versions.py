@@ -3,8 +3,12 @@ roll back and shadow over Zenoh and HTTP while carts are served; the guard, the 
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import shutil
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -92,15 +96,24 @@ def _frame(seed: int) -> bytes:
     return encode_jpeg((np.random.default_rng(seed).random((480, 640, 3)) * 255).astype(np.uint8))
 
 
-def _observation(cart: str, seq: int, jpeg: bytes) -> pb.Observation:
+def _observation(cart: str, seq: int, jpeg: bytes, deadline_s: float = 3.0) -> pb.Observation:
     return pb.Observation(
-        cart_id=cart, epoch=1, seq=seq, stage=pb.STAGE_LUMEN_TRAVERSAL, jpeg=jpeg, width=640, height=480, deadline_s=3
+        cart_id=cart,
+        epoch=1,
+        seq=seq,
+        stage=pb.STAGE_LUMEN_TRAVERSAL,
+        jpeg=jpeg,
+        width=640,
+        height=480,
+        deadline_s=deadline_s,
     )
 
 
-def _client(stack: Stack, cart: str, accept: tuple[str, ...] = ()) -> tuple[zenoh.Session, InferenceClient]:
+def _client(
+    stack: Stack, cart: str, accept: tuple[str, ...] = (), deadline_s: float = 3.0
+) -> tuple[zenoh.Session, InferenceClient]:
     session = open_session(client_config(stack.router_port))
-    client = InferenceClient(session, "default", cart, 3.0, accept)
+    client = InferenceClient(session, "default", cart, deadline_s, accept)
     end = time.monotonic() + 10
     while not client.liveness.alive and time.monotonic() < end:
         time.sleep(0.02)
@@ -353,37 +366,132 @@ def test_http_admin_needs_the_token_and_maps_vllm_lora_routes(stack: Stack) -> N
     assert unloaded.status_code == 200 or "active" in unloaded.text
 
 
-def test_cli_lists_and_activates_over_zenoh(stack: Stack) -> None:
-    import subprocess
-    import sys
-
-    _activate(stack, "bilivla/1.0")
-    root = Path(__file__).resolve().parents[1]
-    base = [sys.executable, "-m", "apps.cli", "model"]
-    where = ["--server", SERVER, "--connect", f"tcp/127.0.0.1:{stack.router_port}"]
-    env = {"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"}
-    listing = subprocess.run([*base, "list", *where], cwd=root, capture_output=True, text=True, timeout=60, env=env)
-    assert listing.returncode == 0, listing.stderr
-    assert "bilivla/1.0" in listing.stdout and "active" in listing.stdout and "0.50" in listing.stdout
-    missing = subprocess.run(
-        [*base, "activate", "bilivla/9.9", *where], cwd=root, capture_output=True, text=True, timeout=60, env=env
-    )
-    assert missing.returncode == 1 and "refused: " in missing.stderr and "not loaded" in missing.stderr
-    nobody = subprocess.run(
-        [*base, "status", "--server", "nobody", "--connect", f"tcp/127.0.0.1:{stack.router_port}"],
-        cwd=root,
+def _cli(stack: Stack, *args: str, server: str = SERVER) -> subprocess.CompletedProcess[str]:
+    """``bilivla model ARGS`` in its own process, against the stack's router."""
+    where = ["--server", server, "--connect", f"tcp/127.0.0.1:{stack.router_port}"]
+    return subprocess.run(
+        [sys.executable, "-m", "apps.cli", "model", *args, *where],
+        cwd=Path(__file__).resolve().parents[1],
         capture_output=True,
         text=True,
         timeout=60,
-        env=env,
+        env={"HF_HUB_OFFLINE": "1", "PATH": "/usr/bin:/bin"},
     )
+
+
+def test_cli_lists_and_activates_over_zenoh(stack: Stack) -> None:
+    _activate(stack, "bilivla/1.0")
+    listing = _cli(stack, "list")
+    assert listing.returncode == 0, listing.stderr
+    assert "bilivla/1.0" in listing.stdout and "active" in listing.stdout and "0.50" in listing.stdout
+    missing = _cli(stack, "activate", "bilivla/9.9")
+    assert missing.returncode == 1 and "refused: " in missing.stderr and "not loaded" in missing.stderr
+    nobody = _cli(stack, "status", server="nobody")
     assert nobody.returncode == 1 and "no model server 'nobody'" in nobody.stderr
 
 
-def test_pack_cli_writes_a_version(tmp_path: Path, stack: Stack) -> None:
-    import subprocess
-    import sys
+def _operations(stack: Stack, op: str, outcome: str) -> float:
+    labels = {"operation": op, "outcome": outcome}
+    return stack.server.registry.get_sample_value("bilivla_server_model_operations_total", labels) or 0.0
 
+
+def test_status_and_list_answer_on_both_front_ends_while_a_load_runs(stack: Stack) -> None:
+    """A load held waiting (a batch in flight on its base holds the base's lock): Zenoh status and list,
+    the CLI's status and HTTP /admin/status and /admin/models all answer at once, saying what loads."""
+    _activate(stack, "bilivla/1.0")  # the carts' version has its own base: serving does not wait here
+    assert stack.admin(pb.MODEL_OP_LOAD, version="bilivla/1.1").ok  # holds the base 4.0-held goes on
+    work = stack.root.parent
+    pack(work / "adapter-b", stack.root, "bilivla", "4.0-held", base=work / "base")
+    (shared,) = [b for key, b in stack.server.host.bases._bases.items() if Path(key[0]) == (work / "base").resolve()]
+    holding, released = threading.Event(), threading.Event()
+
+    def batch_in_flight() -> None:
+        with shared.lock:
+            holding.set()
+            released.wait(60)
+
+    holder = threading.Thread(target=batch_in_flight)
+    holder.start()
+    assert holding.wait(10)
+    loads: list[pb.ModelStatus] = []
+    loader = threading.Thread(target=lambda: loads.append(stack.admin(pb.MODEL_OP_LOAD, version="bilivla/4.0-held")))
+    loader.start()
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    try:
+        end = time.monotonic() + 20
+        while stack.admin(pb.MODEL_OP_STATUS).message != "loading bilivla/4.0-held":
+            assert time.monotonic() < end, "the load did not start"
+            time.sleep(0.05)
+        for op in (pb.MODEL_OP_STATUS, pb.MODEL_OP_LIST):
+            started = time.monotonic()
+            status = send_command(stack.session, SERVER, pb.ModelCommand(op=op, requested_by="pytest"), 10)
+            assert status.ok and status.message == "loading bilivla/4.0-held", status
+            assert time.monotonic() - started < 5.0
+        for route in ("/admin/status", "/admin/models"):
+            started = time.monotonic()
+            answer = httpx.get(f"{stack.http}{route}", headers=auth, timeout=10)
+            assert answer.status_code == 200 and answer.json()["message"] == "loading bilivla/4.0-held", answer.text
+            assert time.monotonic() - started < 5.0
+        cli = _cli(stack, "status")
+        assert cli.returncode == 0 and "loading bilivla/4.0-held" in cli.stdout, cli.stderr
+        assert loader.is_alive() and not loads  # all of that while the load still waited
+    finally:
+        released.set()
+        holder.join(10)
+        loader.join(120)
+    assert loads and loads[0].ok, loads
+    states = {f"{v.ref.name}/{v.ref.version}": v.state for v in loads[0].versions}
+    assert states["bilivla/4.0-held"] == pb.VERSION_STATE_LOADED and not loads[0].message.startswith("loading")
+    assert stack.admin(pb.MODEL_OP_UNLOAD, version="bilivla/4.0-held").ok
+
+
+def test_a_load_that_fails_is_refused_with_its_reason_on_both_front_ends(
+    stack: Stack, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A RuntimeError inside the load (a shape mismatch; a CUDA out-of-memory takes the same path) is a
+    refusal within seconds: a ModelStatus with ok=false and the reason over Zenoh, a 409 over HTTP; the
+    active version keeps serving, nothing is loaded, each refusal is counted and logged."""
+    _activate(stack, "bilivla/1.0")
+    broken = stack.root.parent / "broken-base"
+    shutil.copytree(stack.root.parent / "base", broken)
+    config = json.loads((broken / "config.json").read_text())
+    config["text_config"]["intermediate_size"] = 96  # the weights are 64 wide: a size mismatch on load
+    (broken / "config.json").write_text(json.dumps(config))
+    pack(broken, stack.root, "broken", "1.0")
+    refused_before = _operations(stack, "load", "refused")
+    with caplog.at_level(logging.INFO, logger="model_server.models"):
+        started = time.monotonic()
+        status = stack.admin(pb.MODEL_OP_LOAD, version="broken/1.0")
+        over_zenoh_s = time.monotonic() - started
+        started = time.monotonic()
+        answer = httpx.post(
+            f"{stack.http}/admin/models/load",
+            json={"version": "broken/1.0"},
+            headers={"Authorization": f"Bearer {TOKEN}"},
+            timeout=120,
+        )
+        over_http_s = time.monotonic() - started
+    assert not status.ok and "loading broken/1.0 failed: RuntimeError" in status.error, status.error
+    assert "ignore_mismatched_sizes" in status.error and over_zenoh_s < 60  # transformers' own reason
+    assert answer.status_code == 409 and over_http_s < 60
+    assert answer.json()["error"]["message"] == status.error
+    assert status.active.version == "1.0"
+    states = {f"{v.ref.name}/{v.ref.version}": v.state for v in status.versions}
+    assert states["broken/1.0"] == pb.VERSION_STATE_AVAILABLE  # listed, not loaded
+    assert _operations(stack, "load", "refused") == refused_before + 2
+    refusals = [r for r in caplog.records if "model load broken/1.0" in r.getMessage()]
+    assert len(refusals) == 2 and all("refused: loading broken/1.0 failed" in r.getMessage() for r in refusals)
+    # A generous deadline: this asks whether 1.0 still serves, not how fast a loaded 2-core machine is.
+    session, client = _client(stack, "cart-after-refusal", deadline_s=15.0)
+    try:
+        result = client.request(_observation("cart-after-refusal", 1, _frame(1), deadline_s=15.0))
+        assert result.decision is not None and result.decision.message.model.version == "1.0"
+    finally:
+        client.close()
+        session.close()
+
+
+def test_pack_cli_writes_a_version(tmp_path: Path, stack: Stack) -> None:
     root = Path(__file__).resolve().parents[1]
     src = tmp_path / "adapter"
     shutil.copytree(stack.root.parent / "adapter-a", src)

@@ -241,9 +241,9 @@ class QwenVLBackend(Backend):
             self._model = self._model.unload()  # the LoRA layers out, the base modules back in place
             self.active_adapter = None
         else:
-            self._model.delete_adapter(slot)
-            if self.active_adapter == name:
+            if self.active_adapter == name:  # another one first: peft would warn and pick one itself
                 self.set_adapter(next(iter(self._slots)))
+            self._model.delete_adapter(slot)
         self._info = None
 
     def infer_with_adapter(self, requests: Sequence[BackendRequest], name: str | None) -> list[BackendResult]:

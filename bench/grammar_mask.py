@@ -8,9 +8,18 @@ token and the forced run after it — in two ways:
 (a) ``walk``: ``GrammarBatch`` alone, each row choosing uniformly among its allowed tokens (the worst a
     model can do: long numbers, every branch visited), for batches of 1, 4 and 8 rows;
 (b) ``backend``: ``QwenVLBackend.infer_batch`` on a tiny random Qwen3-VL built with that tokenizer
-    (embeddings 151,936 × 32, greedy), where the backend's own ``last_stats.grammar_cpu_s`` is the
-    number, with its forward passes per decision beside it. torch runs on one thread, so that the
-    process CPU time of the grammar is its work and not idle OpenMP threads spinning.
+    (embeddings 151,936 × 32, greedy), a different frame for every row, where the backend's own
+    ``last_stats.grammar_cpu_s`` is the number, with its forward passes per decision beside it; as
+    ``backend_cold`` too, with the grammar's step cache emptied before every batch (no position seen
+    before: the worst case). torch runs on one thread, so that the process CPU time of the grammar is
+    its work and not idle OpenMP threads spinning.
+
+What (b) measures on a CPU: the grammar's CPU time between two forward passes that run on the same
+CPU and sweep its caches (the tiny model's 151,936-row embedding and output layer are 19 MB each), so
+each step starts cache-cold; the same walk measured warm costs about a quarter of that (on this machine
+at load 12: 0.77 ms warm, 3.34 ms with a 32 MB sweep before each step, 3.59 ms in the backend, before
+the step cache). On a GPU the forward pass does not sweep the host's caches. The numbers depend on the
+machine's load (other processes share its caches): the load average is printed beside them.
 
 Per decision = the batch's grammar CPU / its rows. Prints p50/p99 per batch size and writes JSON
 (``--out``). A missed target is printed as MISSED, not an exit code.
@@ -79,14 +88,20 @@ def walk(grammar: TokenGrammar, rows: int, batches: int, seed: int) -> dict[str,
     return _summary(per_decision) | {"free_token_steps_per_batch": round(sum(free_tokens) / len(free_tokens), 2)}
 
 
-def through_backend(backend: QwenVLBackend, rows: int, batches: int) -> dict[str, Any]:
-    """(b): the backend's own grammar CPU and forward passes, greedy on a random model."""
+def through_backend(backend: QwenVLBackend, rows: int, batches: int, *, cold: bool) -> dict[str, Any]:
+    """(b): the backend's own grammar CPU and forward passes, greedy on a random model, a different frame
+    for every row of every batch; ``cold``: the grammar's step cache emptied before each batch (every
+    position new, the worst case), else kept as a server keeps it."""
     stages = list(Stage)
-    images = [decode_jpeg(cart_frames(i)[0]) for i in range(rows)]
-    requests = [BackendRequest(img, stages[i % 3], stages[i % 3].instruction) for i, img in enumerate(images)]
-    backend.infer_batch(requests)  # warm-up: prompt cache, first masks
+    frames = [decode_jpeg(f) for cart in range(rows * batches) for f in cart_frames(cart, 1)]
+    warm_up = [BackendRequest(frames[0], stages[0], stages[0].instruction)]
+    backend.infer_batch(warm_up)  # the prompt cache, the first masks
     per_decision, passes = [], []
-    for _ in range(batches):
+    for batch in range(batches):
+        chosen = range(batch * rows, (batch + 1) * rows)
+        requests = [BackendRequest(frames[i], stages[i % 3], stages[i % 3].instruction) for i in chosen]
+        if cold:
+            backend.token_grammar.step.cache_clear()
         results = backend.infer_batch(requests)
         if not all(r.ok for r in results):
             raise AssertionError(f"format failures: {[r.error for r in results if not r.ok]}")
@@ -118,13 +133,17 @@ def main() -> None:
         grammar = backend.token_grammar
         results["vocabulary"] = {"tokens": len(backend.tokenizer), "logits": grammar.vocab_size}
         results["walk"] = {str(n): walk(grammar, n, args.batches, seed=n) for n in args.sizes}
-        results["backend"] = {str(n): through_backend(backend, n, args.backend_batches) for n in args.sizes}
+        results["backend"] = {str(n): through_backend(backend, n, args.backend_batches, cold=False) for n in args.sizes}
+        results["backend_cold"] = {
+            str(n): through_backend(backend, n, args.backend_batches, cold=True) for n in args.sizes
+        }
     results["load_average_1m"] = {"before": round(load_before, 2), "after": round(os.getloadavg()[0], 2)}
-    worst = max(v["p50_ms"] for part in ("walk", "backend") for v in results[part].values())
+    parts = ("walk", "backend", "backend_cold")
+    worst = max(v["p50_ms"] for part in parts for v in results[part].values())
     results["target_met"] = worst <= TARGET_MS
     print(f"grammar CPU per decision at {results['vocabulary']['tokens']:,} tokens (target p50 ≤ {TARGET_MS} ms)")
     print(f"{'':<10}{'rows':>6}{'p50 ms':>10}{'p99 ms':>10}{'passes':>10}")
-    for part in ("walk", "backend"):
+    for part in parts:
         for rows, row in results[part].items():
             passes = row.get("forward_passes_per_decision", "-")
             print(f"{part:<10}{rows:>6}{row['p50_ms']:>10.3f}{row['p99_ms']:>10.3f}{passes!s:>10}")

@@ -15,9 +15,15 @@ walks one batch of rows through it:
   encodes it alone, which is how training feeds the answer: a decoder feeds the whole chunk in one
   forward pass.
 
-Memory is bounded: per row one matcher (a copy of the compiled one) and its tokens; the only caches
-are the compiled grammar per tokenizer and the token ids of each forced run, of which the grammar has
-a fixed, small set (the scaffold pieces and the number tails), capped anyway.
+Memory is bounded: per row one matcher (a copy of the compiled one) and its tokens; the caches are the
+compiled grammar per tokenizer, the token ids of each forced run (a fixed, small set: the scaffold pieces
+and the number tails, capped anyway), and the automaton's steps keyed on the grammar position (``step``:
+the segment, the text inside it and only the earlier box values a later bound still needs, so the target,
+the scaffold, x and the action are shared by every decision; capped at ``_STEPS_KEPT``).
+
+Why the steps are kept: the character automaton is Python, a few dozen calls per token, and on a CPU
+host whose forward pass runs between two grammar steps (evicting the caches) that costs about four times
+what it costs warm; one lookup replaces it wherever the position was seen before.
 
 A token the grammar refuses (a tokenizer whose pieces cross the bounded numbers in a way the filter
 cannot see, or a broken tokenizer) ends its row with an error, which the backend reports as a format
@@ -34,12 +40,14 @@ from dataclasses import dataclass, field
 import numpy as np
 from llguidance import LLExecutor, LLMatcher, LLTokenizer
 
-from model_server.decision_schema import DecisionGrammar, GrammarState
+from model_server.decision_schema import DecisionGrammar, GrammarState, _Number
 
 # Distinct tokenizers kept compiled (a server holds one base, a bench two): each is ~100 MB at 151k tokens.
 _TOKENIZERS_KEPT = 4
 # Forced runs per tokenizer: the grammar has a few hundred (scaffold pieces, number tails); a cap anyway.
 _FORCED_RUNS_KEPT = 4096
+# Steps (position, token) → (position after the token and its forced run) kept per tokenizer: ~200 bytes each.
+_STEPS_KEPT = 16384
 
 
 class GrammarError(RuntimeError):
@@ -82,10 +90,25 @@ class TokenGrammar:
         self.words = (vocab_size + 31) // 32  # 32-bit words of one token mask
         self._executor = LLExecutor()
         self._forced_ids = functools.lru_cache(maxsize=_FORCED_RUNS_KEPT)(self._tokenize)
+        self.step = functools.lru_cache(maxsize=_STEPS_KEPT)(self._step)
+        self.token_text = functools.lru_cache(maxsize=_STEPS_KEPT)(self._token_text)
+        # How many leading box values the bounds at or after each segment still read (w reads x, h reads y).
+        self._values_read = [
+            max(
+                (
+                    b.offset_of + 1
+                    for b in self.grammar.segments[i:]
+                    if isinstance(b, _Number) and b.offset_of is not None
+                ),
+                default=0,
+            )
+            for i in range(len(self.grammar.segments) + 1)
+        ]
         # Digits are single tokens in Qwen's tokenizers (its pre-tokenizer splits numbers into digits): at a
         # digit, the allowed tokens are those of the digits the number's range allows, from this table.
         digit_ids = [self._encode(str(d)) for d in range(10)]
         self.digit_ids = tuple(ids[0] for ids in digit_ids) if all(len(ids) == 1 for ids in digit_ids) else None
+        self._digit_arrays: dict[tuple[int, int], np.ndarray] = {}  # (first, last digit + 1) → their token ids
         self.prefix_text = self.grammar.forced_text(self.grammar.start)
         self.prefix_ids = self._forced_ids(self.prefix_text)
         self._start = self.grammar.advance(self.grammar.start, self.prefix_text)
@@ -106,8 +129,47 @@ class TokenGrammar:
             rows.append(row)
         return GrammarBatch(self, rows)
 
-    def token_text(self, token: int) -> str:
+    def _token_text(self, token: int) -> str:
         return self.tokenizer.decode_bytes([token]).decode("utf-8", errors="replace")
+
+    def position(self, state: GrammarState) -> GrammarState:
+        """``state`` with only the box values a bound at or after its segment reads: what a step depends on."""
+        keep = self._values_read[state.segment]
+        return state if len(state.values) <= keep else GrammarState(state.segment, state.partial, state.values[:keep])
+
+    def _step(self, position: GrammarState, token: int) -> Step:
+        grammar = self.grammar
+        state = grammar.advance(position, self.token_text(token))
+        if state is None:
+            return Step(position, (), (), "the chosen token leaves the decision grammar")
+        forced, after = grammar.forced_run(state)
+        completed = after.values[len(position.values) :]
+        return Step(
+            GrammarState(after.segment, after.partial, ()), completed, self._forced_ids(forced) if forced else ()
+        )
+
+    def digits(self, digits: range) -> np.ndarray:
+        """The token ids of ``digits`` (read-only, shared)."""
+        key = (digits.start, digits.stop)
+        found = self._digit_arrays.get(key)
+        if found is None:
+            assert self.digit_ids is not None
+            found = np.array([self.digit_ids[d] for d in digits], dtype=np.int64)
+            found.flags.writeable = False
+            self._digit_arrays[key] = found
+        return found
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """What consuming a token does from a grammar position: where the row then stands (``after``'s segment
+    and text; its values are the row's own plus ``completed``), the forced run's token ids to feed after
+    the token, or why the token is refused."""
+
+    after: GrammarState
+    completed: tuple[int, ...]
+    forced: tuple[int, ...]
+    error: str = ""
 
 
 class GrammarBatch:
@@ -115,6 +177,7 @@ class GrammarBatch:
         self.grammar = grammar
         self.rows = rows
         self._bitmask = np.zeros((len(rows), grammar.words), dtype=np.int32)
+        self._pointer, self._row_bytes = self._bitmask.ctypes.data, grammar.words * 4
 
     @property
     def done(self) -> bool:
@@ -124,7 +187,7 @@ class GrammarBatch:
         """The allowed token ids of every row (empty for a row that is done), in row order."""
         by_table = [self._digits(row) if not row.done else None for row in self.rows]
         live = [i for i, row in enumerate(self.rows) if not row.done and by_table[i] is None]
-        pointer, size = self._bitmask.ctypes.data, self._bitmask.shape[1] * 4
+        pointer, size = self._pointer, self._row_bytes
         if len(live) == 1:  # one row: in this thread (handing one mask to the executor's threads costs more)
             self.rows[live[0]].matcher.unsafe_compute_mask_ptr(pointer + live[0] * size, size)
         elif live:
@@ -158,7 +221,7 @@ class GrammarBatch:
         state = row.state
         if table is None or state is None or not grammar.in_number(state) or len(state.partial) == 1:
             return None
-        return np.array([table[d] for d in grammar.next_digits(state)], dtype=np.int64)
+        return self.grammar.digits(grammar.next_digits(state))
 
     def _within_bounds(self, state: GrammarState, ids: np.ndarray) -> np.ndarray:
         """The tokens of ``ids`` the language allows from ``state`` (single digits by the number's range,
@@ -179,20 +242,20 @@ class GrammarBatch:
         """Consume ``token`` (chosen from ``masks()[index]``) for row ``index``; returns the tokens to feed
         next: ``token`` and the forced run after it (cut at the row's ``max_tokens``)."""
         row = self.rows[index]
-        grammar = self.grammar.grammar
-        row.state = grammar.advance(row.state, self.grammar.token_text(token))
         chunk = [token]
-        if row.state is None or not row.matcher.consume_token(token):
+        state = row.state
+        step = self.grammar.step(self.grammar.position(state), token) if state is not None else None
+        if state is None or step is None or step.error or not row.matcher.consume_token(token):
+            row.state = None
             row.done, row.error = True, "the chosen token leaves the decision grammar"
         else:
-            forced, after = grammar.forced_run(row.state)
-            if forced:
-                forced_ids = list(self.grammar._forced_ids(forced))
-                if not row.matcher.consume_tokens(forced_ids):
-                    row.done, row.error = True, f"the forced text {forced!r} is refused: {row.matcher.get_error()}"
-                row.state = after
-                chunk += forced_ids
-            if row.state is None or grammar.is_complete(row.state):
+            if step.forced:
+                if not row.matcher.consume_tokens(list(step.forced)):
+                    refused = f"the forced tokens {step.forced} are refused: {row.matcher.get_error()}"
+                    row.done, row.error = True, refused
+                chunk += step.forced
+            row.state = GrammarState(step.after.segment, step.after.partial, state.values + step.completed)
+            if self.grammar.grammar.is_complete(row.state):
                 row.done = True
         room = row.max_tokens - len(row.tokens)
         if len(chunk) > room or (len(chunk) == room and not row.done):  # the limit comes first

@@ -36,6 +36,7 @@ from services.codec import encode_jpeg
 from services.domain import FallbackReason
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
+from tests.base_lock import batch_in_flight
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -96,16 +97,9 @@ def _frame(seed: int) -> bytes:
     return encode_jpeg((np.random.default_rng(seed).random((480, 640, 3)) * 255).astype(np.uint8))
 
 
-def _observation(cart: str, seq: int, jpeg: bytes, deadline_s: float = 3.0) -> pb.Observation:
+def _observation(cart: str, seq: int, jpeg: bytes) -> pb.Observation:
     return pb.Observation(
-        cart_id=cart,
-        epoch=1,
-        seq=seq,
-        stage=pb.STAGE_LUMEN_TRAVERSAL,
-        jpeg=jpeg,
-        width=640,
-        height=480,
-        deadline_s=deadline_s,
+        cart_id=cart, epoch=1, seq=seq, stage=pb.STAGE_LUMEN_TRAVERSAL, jpeg=jpeg, width=640, height=480, deadline_s=3
     )
 
 
@@ -403,21 +397,13 @@ def test_status_and_list_answer_on_both_front_ends_while_a_load_runs(stack: Stac
     work = stack.root.parent
     pack(work / "adapter-b", stack.root, "bilivla", "4.0-held", base=work / "base")
     (shared,) = [b for key, b in stack.server.host.bases._bases.items() if Path(key[0]) == (work / "base").resolve()]
-    holding, released = threading.Event(), threading.Event()
-
-    def batch_in_flight() -> None:
-        with shared.lock:
-            holding.set()
-            released.wait(60)
-
-    holder = threading.Thread(target=batch_in_flight)
-    holder.start()
-    assert holding.wait(10)
     loads: list[pb.ModelStatus] = []
-    loader = threading.Thread(target=lambda: loads.append(stack.admin(pb.MODEL_OP_LOAD, version="bilivla/4.0-held")))
-    loader.start()
     auth = {"Authorization": f"Bearer {TOKEN}"}
-    try:
+    with batch_in_flight(shared.lock):
+        loader = threading.Thread(
+            target=lambda: loads.append(stack.admin(pb.MODEL_OP_LOAD, version="bilivla/4.0-held"))
+        )
+        loader.start()
         end = time.monotonic() + 20
         while stack.admin(pb.MODEL_OP_STATUS).message != "loading bilivla/4.0-held":
             assert time.monotonic() < end, "the load did not start"
@@ -435,10 +421,7 @@ def test_status_and_list_answer_on_both_front_ends_while_a_load_runs(stack: Stac
         cli = _cli(stack, "status")
         assert cli.returncode == 0 and "loading bilivla/4.0-held" in cli.stdout, cli.stderr
         assert loader.is_alive() and not loads  # all of that while the load still waited
-    finally:
-        released.set()
-        holder.join(10)
-        loader.join(120)
+    loader.join(120)
     assert loads and loads[0].ok, loads
     states = {f"{v.ref.name}/{v.ref.version}": v.state for v in loads[0].versions}
     assert states["bilivla/4.0-held"] == pb.VERSION_STATE_LOADED and not loads[0].message.startswith("loading")
@@ -484,7 +467,9 @@ def test_a_load_that_fails_is_refused_with_its_reason_on_both_front_ends(
     # A generous deadline: this asks whether 1.0 still serves, not how fast a loaded 2-core machine is.
     session, client = _client(stack, "cart-after-refusal", deadline_s=15.0)
     try:
-        result = client.request(_observation("cart-after-refusal", 1, _frame(1), deadline_s=15.0))
+        observation = _observation("cart-after-refusal", 1, _frame(1))
+        observation.deadline_s = 15.0
+        result = client.request(observation)
         assert result.decision is not None and result.decision.message.model.version == "1.0"
     finally:
         client.close()

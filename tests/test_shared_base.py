@@ -34,6 +34,7 @@ from model_server.registry import Registry, RegistryError, pack
 from model_server.shared_base import BasePool
 from protos import pb
 from services.domain import Stage
+from tests.base_lock import batch_in_flight
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -120,19 +121,9 @@ def test_status_and_rollback_answer_while_a_load_runs(work: Work, host: ModelHos
     assert host.execute(command(pb.MODEL_OP_ACTIVATE, "bilivla/1.2")).ok
     # A batch in flight on the base (its lock held) keeps the load of 1.3 waiting: the load is running.
     (shared,) = host.bases._bases.values()
-    released, holding = threading.Event(), threading.Event()
-
-    def batch_in_flight() -> None:
-        with shared.lock:
-            holding.set()
-            released.wait(60)
-
-    holder = threading.Thread(target=batch_in_flight)
-    holder.start()
-    holding.wait(10)
-    loading = threading.Thread(target=host.execute, args=(command(pb.MODEL_OP_LOAD, "bilivla/1.3", warm_up=1),))
-    loading.start()
-    try:
+    with batch_in_flight(shared.lock):
+        loading = threading.Thread(target=host.execute, args=(command(pb.MODEL_OP_LOAD, "bilivla/1.3", warm_up=1),))
+        loading.start()
         end = time.monotonic() + 10
         while host.execute(command(pb.MODEL_OP_STATUS)).message != "loading bilivla/1.3":
             assert time.monotonic() < end, "the load did not start"
@@ -144,10 +135,7 @@ def test_status_and_rollback_answer_while_a_load_runs(work: Work, host: ModelHos
         assert rolled.ok, rolled.error
         assert rolled.active.version == "1.1" and time.monotonic() - started < 2.0
         assert loading.is_alive()  # the load still waits: the rollback did not wait for it
-    finally:
-        released.set()
-        holder.join(10)
-        loading.join(60)
+    loading.join(60)
     assert "bilivla/1.3" in host._loaded
 
 

@@ -10,9 +10,9 @@ token and the forced run after it — in two ways:
 (b) ``backend``: ``QwenVLBackend.infer_batch`` on a tiny random Qwen3-VL built with that tokenizer
     (embeddings 151,936 × 32, greedy), a different frame for every row, where the backend's own
     ``last_stats.grammar_cpu_s`` is the number, with its forward passes per decision beside it; as
-    ``backend_cold`` too, with the grammar's step cache emptied before every batch (no position seen
-    before: the worst case). torch runs on one thread, so that the process CPU time of the grammar is
-    its work and not idle OpenMP threads spinning.
+    ``backend_cold`` too, with what the grammar keeps per position (steps, masks) emptied before every
+    batch (no position seen before: the worst case). torch runs on one thread, so that the process CPU
+    time of the grammar is its work and not idle OpenMP threads spinning.
 
 What (b) measures on a CPU: the grammar's CPU time between two forward passes that run on the same
 CPU and sweep its caches (the tiny model's 151,936-row embedding and output layer are 19 MB each), so
@@ -90,7 +90,7 @@ def walk(grammar: TokenGrammar, rows: int, batches: int, seed: int) -> dict[str,
 
 def through_backend(backend: QwenVLBackend, rows: int, batches: int, *, cold: bool) -> dict[str, Any]:
     """(b): the backend's own grammar CPU and forward passes, greedy on a random model, a different frame
-    for every row of every batch; ``cold``: the grammar's step cache emptied before each batch (every
+    for every row of every batch; ``cold``: what the grammar keeps per position emptied before each batch (every
     position new, the worst case), else kept as a server keeps it."""
     stages = list(Stage)
     frames = [decode_jpeg(f) for cart in range(rows * batches) for f in cart_frames(cart, 1)]
@@ -101,7 +101,7 @@ def through_backend(backend: QwenVLBackend, rows: int, batches: int, *, cold: bo
         chosen = range(batch * rows, (batch + 1) * rows)
         requests = [BackendRequest(frames[i], stages[i % 3], stages[i % 3].instruction) for i in chosen]
         if cold:
-            backend.token_grammar.step.cache_clear()
+            backend.token_grammar.forget()
         results = backend.infer_batch(requests)
         if not all(r.ok for r in results):
             raise AssertionError(f"format failures: {[r.error for r in results if not r.ok]}")

@@ -5,25 +5,31 @@ tokenizer, built once per tokenizer and shared (``token_grammar``: at Qwen3's 15
 the token trie takes about a second; the cache holds a few tokenizers, never more). ``GrammarBatch``
 walks one batch of rows through it:
 
-* ``masks()`` computes every live row's token mask in one call (llguidance's executor, rows in
-  parallel, the GIL released) and returns each row's allowed token ids;
+* ``masks()`` returns each live row's allowed token ids: known at the row's grammar position (a digit's
+  table, or the ids computed at the same position by an earlier decision), else computed by llguidance
+  for those rows in one call (its executor, rows in parallel, the GIL released);
 * where the regular expression admits more than the language (w ≤ 1 − x, h ≤ 1 − y, which depend on an
   earlier number), the row's ``DecisionGrammar`` state filters the few digit tokens left: the answer
   is always in the language that ``parse_decision`` accepts;
-* ``accept(row, token)`` consumes the chosen token and returns it with the run of text the grammar
-  then forces (the scaffold, the digits a bound leaves no choice about), tokenized as the tokenizer
-  encodes it alone, which is how training feeds the answer: a decoder feeds the whole chunk in one
-  forward pass.
+* ``accept(row, token)`` checks the chosen token against the character automaton (the language
+  itself) and returns it with the run of text the grammar then forces (the scaffold, the digits a bound
+  leaves no choice about), tokenized as the tokenizer encodes it alone, which is how training feeds the
+  answer: a decoder feeds the whole chunk in one forward pass.
 
-Memory is bounded: per row one matcher (a copy of the compiled one) and its tokens; the caches are the
-compiled grammar per tokenizer, the token ids of each forced run (a fixed, small set: the scaffold pieces
-and the number tails, capped anyway), and the automaton's steps keyed on the grammar position (``step``:
-the segment, the text inside it and only the earlier box values a later bound still needs, so the target,
-the scaffold, x and the action are shared by every decision; capped at ``_STEPS_KEPT``).
+Memory is bounded: per row its tokens and, once a mask had to be computed, one matcher (a copy of the
+compiled one); the caches are the compiled grammar per tokenizer, the token ids of each forced run (a
+fixed, small set: the scaffold pieces and the number tails, capped anyway), and, keyed on the grammar
+position (the segment, the text inside it and only the earlier box values a later bound still needs, so
+the target, the scaffold, x and the action are shared by every decision), the automaton's steps
+(``step``, capped at ``_STEPS_KEPT``) and the allowed ids outside the digit tables (``known``, capped at
+``_MASKS_KEPT``). A position's mask can be kept because the regular expression's segments are
+independent (what it allows next depends on the segment and the text inside it only) and the bounds'
+filter reads only the values the position keeps.
 
-Why the steps are kept: the character automaton is Python, a few dozen calls per token, and on a CPU
-host whose forward pass runs between two grammar steps (evicting the caches) that costs about four times
-what it costs warm; one lookup replaces it wherever the position was seen before.
+Why they are kept: the character automaton is Python, a few dozen calls per token, and llguidance's
+mask at 151,669 tokens plus reading its bits is about 0.2 ms; on a CPU host whose forward pass runs
+between two grammar steps (evicting the caches) the Python costs about four times what it costs warm;
+one lookup replaces both wherever the position was seen before, and the matcher is then not needed.
 
 A token the grammar refuses (a tokenizer whose pieces cross the bounded numbers in a way the filter
 cannot see, or a broken tokenizer) ends its row with an error, which the backend reports as a format
@@ -48,6 +54,9 @@ _TOKENIZERS_KEPT = 4
 _FORCED_RUNS_KEPT = 4096
 # Steps (position, token) → (position after the token and its forced run) kept per tokenizer: ~200 bytes each.
 _STEPS_KEPT = 16384
+# Allowed token ids kept per grammar position outside the digit tables (the target's and the action's choice
+# points, a few dozen positions in all; the largest arrays a few thousand ids): oldest dropped first.
+_MASKS_KEPT = 1024
 
 
 class GrammarError(RuntimeError):
@@ -56,12 +65,16 @@ class GrammarError(RuntimeError):
 
 @dataclass(slots=True)
 class GrammarRow:
-    """One request's walk through the grammar."""
+    """One request's walk through the grammar. Its llguidance matcher is made, and fed the tokens accepted
+    since it last computed a mask (``pending``), only when a mask must be computed (``GrammarBatch.masks``):
+    where every position is known, a decision needs no llguidance call at all; which tokens are accepted is
+    the character automaton's decision (``TokenGrammar.step``) either way."""
 
-    matcher: LLMatcher
     state: GrammarState | None
     max_tokens: int  # completion tokens allowed (the prefix counts)
     tokens: list[int] = field(default_factory=list)  # the completion: prefix, then chosen and forced tokens
+    matcher: LLMatcher | None = None  # a copy of the compiled grammar's, the prefix consumed; made when needed
+    pending: list[int] = field(default_factory=list)  # accepted tokens the matcher has not consumed yet
     done: bool = False
     error: str = ""
     cut: bool = False  # stopped by max_tokens before the decision was complete
@@ -92,6 +105,8 @@ class TokenGrammar:
         self._forced_ids = functools.lru_cache(maxsize=_FORCED_RUNS_KEPT)(self._tokenize)
         self.step = functools.lru_cache(maxsize=_STEPS_KEPT)(self._step)
         self.token_text = functools.lru_cache(maxsize=_STEPS_KEPT)(self._token_text)
+        self.digit_table = functools.lru_cache(maxsize=_STEPS_KEPT)(self._digit_table)
+        self.masks_kept: dict[GrammarState, np.ndarray] = {}  # position → allowed ids (read-only), see known()
         # How many leading box values the bounds at or after each segment still read (w reads x, h reads y).
         self._values_read = [
             max(
@@ -112,6 +127,8 @@ class TokenGrammar:
         self.prefix_text = self.grammar.forced_text(self.grammar.start)
         self.prefix_ids = self._forced_ids(self.prefix_text)
         self._start = self.grammar.advance(self.grammar.start, self.prefix_text)
+        if not self._template.consume_tokens(list(self.prefix_ids)):  # rows' matchers are copies of this one
+            raise GrammarError(f"the tokenizer's prefix tokens are refused: {self._template.get_error()}")
 
     def _tokenize(self, text: str) -> tuple[int, ...]:
         return tuple(self._encode(text))
@@ -120,11 +137,8 @@ class TokenGrammar:
         """A batch of ``len(max_tokens)`` rows, the forced prefix already consumed by each."""
         rows = []
         for limit in max_tokens:
-            matcher = self._template.deep_copy()
-            row = GrammarRow(matcher=matcher, state=self._start, max_tokens=limit, tokens=list(self.prefix_ids))
-            if not matcher.consume_tokens(list(self.prefix_ids)):
-                row.done, row.error = True, f"the tokenizer's prefix tokens are refused: {matcher.get_error()}"
-            elif len(row.tokens) >= limit:  # the limit falls inside the forced prefix
+            row = GrammarRow(state=self._start, max_tokens=limit, tokens=list(self.prefix_ids))
+            if len(row.tokens) >= limit:  # the limit falls inside the forced prefix
                 row.done, row.cut, row.tokens = True, True, row.tokens[:limit]
             rows.append(row)
         return GrammarBatch(self, rows)
@@ -147,6 +161,34 @@ class TokenGrammar:
         return Step(
             GrammarState(after.segment, after.partial, ()), completed, self._forced_ids(forced) if forced else ()
         )
+
+    def known(self, position: GrammarState) -> np.ndarray | None:
+        """The allowed token ids at ``position`` without llguidance, where they are known: at a digit of a
+        number, from the digit table; elsewhere, as computed at the same position before (the mask of the
+        regular expression depends on the segment and the text inside it only, the bounds' filter on the
+        box values ``position`` keeps). None: compute them (then ``keep`` them)."""
+        found = self.masks_kept.get(position)
+        return found if found is not None else self.digit_table(position)
+
+    def keep(self, position: GrammarState, ids: np.ndarray) -> None:
+        ids.flags.writeable = False
+        while len(self.masks_kept) >= _MASKS_KEPT:
+            self.masks_kept.pop(next(iter(self.masks_kept)))
+        self.masks_kept[position] = ids
+
+    def forget(self) -> None:
+        """Empty what is kept per grammar position (steps, digit tables, masks): every position new again."""
+        self.step.cache_clear()
+        self.digit_table.cache_clear()
+        self.masks_kept.clear()
+
+    def _digit_table(self, position: GrammarState) -> np.ndarray | None:
+        """At a digit of a number: the token ids of the digits its range allows (None elsewhere, or for a
+        tokenizer whose digits are not single tokens: then llguidance's mask and the filter decide)."""
+        grammar = self.grammar
+        if self.digit_ids is None or not grammar.in_number(position) or len(position.partial) == 1:
+            return None
+        return self.digits(grammar.next_digits(position))
 
     def digits(self, digits: range) -> np.ndarray:
         """The token ids of ``digits`` (read-only, shared)."""
@@ -184,15 +226,19 @@ class GrammarBatch:
         return all(row.done for row in self.rows)
 
     def masks(self) -> list[np.ndarray]:
-        """The allowed token ids of every row (empty for a row that is done), in row order."""
-        by_table = [self._digits(row) if not row.done else None for row in self.rows]
-        live = [i for i, row in enumerate(self.rows) if not row.done and by_table[i] is None]
+        """The allowed token ids of every row (empty for a row that is done), in row order: known at the row's
+        position (``TokenGrammar.known``), or computed by llguidance for the rows in one call."""
+        grammar = self.grammar
+        positions = [grammar.position(r.state) if not r.done and r.state is not None else None for r in self.rows]
+        by_table = [grammar.known(p) if p is not None else None for p in positions]
+        matchers = {i: m for i, row in enumerate(self.rows) if by_table[i] is None and (m := self._caught_up(row))}
         pointer, size = self._pointer, self._row_bytes
-        if len(live) == 1:  # one row: in this thread (handing one mask to the executor's threads costs more)
-            self.rows[live[0]].matcher.unsafe_compute_mask_ptr(pointer + live[0] * size, size)
-        elif live:
+        if len(matchers) == 1:  # one row: in this thread (handing one mask to the executor's threads costs more)
+            ((i, matcher),) = matchers.items()
+            matcher.unsafe_compute_mask_ptr(pointer + i * size, size)
+        elif matchers:
             self.grammar._executor.unsafe_compute_mask_ptr(
-                [(self.rows[i].matcher, i) for i in live], pointer, size, len(self.rows)
+                [(m, i) for i, m in matchers.items()], pointer, size, len(self.rows)
             )
         allowed: list[np.ndarray] = []
         for i, row in enumerate(self.rows):
@@ -204,24 +250,31 @@ class GrammarBatch:
                 allowed.append(table)
                 continue
             ids = _set_bits(self._bitmask[i])
-            if row.matcher.is_error():
-                row.done, row.error = True, f"the grammar matcher failed: {row.matcher.get_error()}"
+            if (matcher := matchers[i]).is_error():
+                row.done, row.error = True, f"the grammar matcher failed: {matcher.get_error()}"
                 ids = ids[:0]
             elif row.state is not None and self.grammar.grammar.bounded(row.state):
                 ids = self._within_bounds(row.state, ids)
             if len(ids) == 0 and not row.done:
                 row.done, row.error = True, "the vocabulary cannot continue the decision here"
+            elif (position := positions[i]) is not None and not row.done:
+                grammar.keep(position, ids)
             allowed.append(ids)
         return allowed
 
-    def _digits(self, row: GrammarRow) -> np.ndarray | None:
-        """At a digit of a number: the token ids of the digits its range allows (None elsewhere, or for a
-        tokenizer whose digits are not single tokens: then llguidance's mask and the filter decide)."""
-        grammar, table = self.grammar.grammar, self.grammar.digit_ids
-        state = row.state
-        if table is None or state is None or not grammar.in_number(state) or len(state.partial) == 1:
+    def _caught_up(self, row: GrammarRow) -> LLMatcher | None:
+        """The row's matcher, made if need be and fed its pending tokens; None for a row that is done (or
+        that this ends: tokens the matcher refuses)."""
+        if row.done:
             return None
-        return self.grammar.digits(grammar.next_digits(state))
+        if row.matcher is None:
+            row.matcher = self.grammar._template.deep_copy()
+        if row.pending:
+            tokens, row.pending = row.pending, []
+            if not row.matcher.consume_tokens(tokens):
+                row.done, row.error = True, f"the grammar matcher refused {tokens}: {row.matcher.get_error()}"
+                return None
+        return row.matcher
 
     def _within_bounds(self, state: GrammarState, ids: np.ndarray) -> np.ndarray:
         """The tokens of ``ids`` the language allows from ``state`` (single digits by the number's range,
@@ -245,15 +298,12 @@ class GrammarBatch:
         chunk = [token]
         state = row.state
         step = self.grammar.step(self.grammar.position(state), token) if state is not None else None
-        if state is None or step is None or step.error or not row.matcher.consume_token(token):
+        if state is None or step is None or step.error:
             row.state = None
             row.done, row.error = True, "the chosen token leaves the decision grammar"
         else:
-            if step.forced:
-                if not row.matcher.consume_tokens(list(step.forced)):
-                    refused = f"the forced tokens {step.forced} are refused: {row.matcher.get_error()}"
-                    row.done, row.error = True, refused
-                chunk += step.forced
+            chunk += step.forced
+            row.pending += chunk  # for the matcher, when a mask must be computed
             row.state = GrammarState(step.after.segment, step.after.partial, state.values + step.completed)
             if self.grammar.grammar.is_complete(row.state):
                 row.done = True

@@ -18,7 +18,7 @@ from transformers import AutoTokenizer
 
 from model_server.backends.tiny_qwen import QWEN_VOCAB_ROWS, _tokenizer
 from model_server.decision_schema import DecisionGrammar, GrammarState, ParsedDecision, format_decision, parse_decision
-from model_server.grammar import _FORCED_RUNS_KEPT, GrammarBatch, TokenGrammar, token_grammar
+from model_server.grammar import _FORCED_RUNS_KEPT, _MASKS_KEPT, GrammarBatch, TokenGrammar, token_grammar
 from services.domain import Action, Box, Target
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -112,6 +112,32 @@ def test_random_walks_at_the_real_vocabulary_are_always_decisions(qwen3: TokenGr
     assert qwen3._forced_ids.cache_info().currsize < min(_FORCED_RUNS_KEPT, 2000)
 
 
+@pytest.mark.timeout(120)
+def test_masks_kept_per_position_equal_the_masks_computed_there(qwen3: TokenGrammar) -> None:
+    """What ``known`` answers from earlier decisions is what llguidance and the filter compute afresh."""
+    rng = random.Random(6)
+    _walk(qwen3, 8, rng)  # other decisions first: their positions are kept
+    hits = 0
+    for _ in range(12):
+        kept, fresh = qwen3.batch([64] * 4), qwen3.batch([64] * 4)
+        while not kept.done:
+            before = dict(qwen3.masks_kept)
+            hits += sum(1 for row in kept.rows if not row.done and qwen3.position(row.state) in before)
+            served = kept.masks()
+            qwen3.forget()  # the fresh batch computes every mask
+            computed = fresh.masks()
+            qwen3.masks_kept.clear()
+            qwen3.masks_kept.update(before)  # the kept batch goes on with what earlier decisions left
+            assert [ids.tolist() for ids in served] == [ids.tolist() for ids in computed]
+            for i, ids in enumerate(served):
+                if len(ids):
+                    token = int(ids[rng.randrange(len(ids))])
+                    assert kept.accept(i, token) == fresh.accept(i, token)
+        assert fresh.done and all(row.done and not row.error for row in kept.rows)
+    assert hits >= 12  # every decision met at least its target's choice point as kept
+    assert 0 < len(qwen3.masks_kept) <= _MASKS_KEPT
+
+
 def test_a_bound_that_leaves_one_digit_forces_it(qwen3: TokenGrammar) -> None:
     """x = 0.999 leaves w = 0.001 only: the grammar forces it, no free token is spent on it."""
     batch = qwen3.batch([64])
@@ -122,7 +148,7 @@ def test_a_bound_that_leaves_one_digit_forces_it(qwen3: TokenGrammar) -> None:
         (token,) = [t for t in batch.masks()[0].tolist() if qwen3.token_text(t) == piece]
         chunk = batch.accept(0, token)
         text += qwen3.tokenizer.decode_str(chunk)
-    assert text.endswith('[0.999,0.500,0.001,0.'), text
+    assert text.endswith("[0.999,0.500,0.001,0."), text
 
 
 def test_max_tokens_cuts_the_row_and_says_so(qwen3: TokenGrammar) -> None:

@@ -141,6 +141,10 @@ class FallbackReason(enum.StrEnum):
     FORMAT_FAILURE = "format_failure"
     SERVER_ERROR = "server_error"
     UNACCEPTED_MODEL = "unaccepted_model"  # a valid decision from a model version the cart does not accept
+    # A reply not signed by a pinned model server's key, or signed for another frame than the one sent.
+    UNAUTHENTICATED = "unauthenticated"
+    # Two different valid decisions for one request: the edge cannot know which to trust.
+    CONFLICTING_REPLIES = "conflicting_replies"
     WALL_CONTACT_MODEL = "wall_contact_model"
     WALL_CONTACT_LOCAL = "wall_contact_local"
     WALL_CONTACT_LIMIT = "wall_contact_limit"  # too many wall contacts in one stage: a latched fault
@@ -171,6 +175,8 @@ _REQUEST_FAILURES = frozenset(
         FallbackReason.FORMAT_FAILURE,
         FallbackReason.SERVER_ERROR,
         FallbackReason.UNACCEPTED_MODEL,
+        FallbackReason.UNAUTHENTICATED,
+        FallbackReason.CONFLICTING_REPLIES,
     }
 )
 

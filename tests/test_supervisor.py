@@ -66,6 +66,8 @@ REQUEST_FAILURES = (
     FallbackReason.FORMAT_FAILURE,
     FallbackReason.SERVER_ERROR,
     FallbackReason.UNACCEPTED_MODEL,
+    FallbackReason.UNAUTHENTICATED,
+    FallbackReason.CONFLICTING_REPLIES,
 )
 
 

@@ -64,6 +64,8 @@ class FallbackReason(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     FALLBACK_DRIVE_FAULT: _ClassVar[FallbackReason]
     FALLBACK_UNACCEPTED_MODEL: _ClassVar[FallbackReason]
     FALLBACK_WALL_CONTACT_LIMIT: _ClassVar[FallbackReason]
+    FALLBACK_UNAUTHENTICATED: _ClassVar[FallbackReason]
+    FALLBACK_CONFLICTING_REPLIES: _ClassVar[FallbackReason]
 
 class DecisionStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -72,6 +74,7 @@ class DecisionStatus(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     DECISION_FORMAT_FAILURE: _ClassVar[DecisionStatus]
     DECISION_DEADLINE_EXCEEDED: _ClassVar[DecisionStatus]
     DECISION_SERVER_ERROR: _ClassVar[DecisionStatus]
+    DECISION_BAD_REQUEST: _ClassVar[DecisionStatus]
 
 class ControlCommand(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -155,11 +158,14 @@ FALLBACK_SERVER_ERROR: FallbackReason
 FALLBACK_DRIVE_FAULT: FallbackReason
 FALLBACK_UNACCEPTED_MODEL: FallbackReason
 FALLBACK_WALL_CONTACT_LIMIT: FallbackReason
+FALLBACK_UNAUTHENTICATED: FallbackReason
+FALLBACK_CONFLICTING_REPLIES: FallbackReason
 DECISION_STATUS_UNSPECIFIED: DecisionStatus
 DECISION_OK: DecisionStatus
 DECISION_FORMAT_FAILURE: DecisionStatus
 DECISION_DEADLINE_EXCEEDED: DecisionStatus
 DECISION_SERVER_ERROR: DecisionStatus
+DECISION_BAD_REQUEST: DecisionStatus
 CONTROL_UNSPECIFIED: ControlCommand
 CONTROL_ENABLE: ControlCommand
 CONTROL_PAUSE: ControlCommand
@@ -276,7 +282,7 @@ class Observation(_message.Message):
     def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., capture_mono_ns: _Optional[int] = ..., stage: _Optional[_Union[Stage, str]] = ..., instruction: _Optional[str] = ..., jpeg: _Optional[bytes] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., joints: _Optional[_Union[JointState, _Mapping]] = ..., deadline_s: _Optional[float] = ..., frame_id: _Optional[int] = ...) -> None: ...
 
 class Decision(_message.Message):
-    __slots__ = ("cart_id", "epoch", "seq", "status", "target", "bbox", "action", "model", "timings", "error", "raw_output")
+    __slots__ = ("cart_id", "epoch", "seq", "status", "target", "bbox", "action", "model", "timings", "error", "raw_output", "observation_sha256")
     CART_ID_FIELD_NUMBER: _ClassVar[int]
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -288,6 +294,7 @@ class Decision(_message.Message):
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
     RAW_OUTPUT_FIELD_NUMBER: _ClassVar[int]
+    OBSERVATION_SHA256_FIELD_NUMBER: _ClassVar[int]
     cart_id: str
     epoch: int
     seq: int
@@ -299,7 +306,18 @@ class Decision(_message.Message):
     timings: ServerTimings
     error: str
     raw_output: str
-    def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., status: _Optional[_Union[DecisionStatus, str]] = ..., target: _Optional[_Union[Target, str]] = ..., bbox: _Optional[_Union[BoundingBox, _Mapping]] = ..., action: _Optional[_Union[Action, str]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., timings: _Optional[_Union[ServerTimings, _Mapping]] = ..., error: _Optional[str] = ..., raw_output: _Optional[str] = ...) -> None: ...
+    observation_sha256: bytes
+    def __init__(self, cart_id: _Optional[str] = ..., epoch: _Optional[int] = ..., seq: _Optional[int] = ..., status: _Optional[_Union[DecisionStatus, str]] = ..., target: _Optional[_Union[Target, str]] = ..., bbox: _Optional[_Union[BoundingBox, _Mapping]] = ..., action: _Optional[_Union[Action, str]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., timings: _Optional[_Union[ServerTimings, _Mapping]] = ..., error: _Optional[str] = ..., raw_output: _Optional[str] = ..., observation_sha256: _Optional[bytes] = ...) -> None: ...
+
+class SignedDecision(_message.Message):
+    __slots__ = ("decision", "signature", "server_id")
+    DECISION_FIELD_NUMBER: _ClassVar[int]
+    SIGNATURE_FIELD_NUMBER: _ClassVar[int]
+    SERVER_ID_FIELD_NUMBER: _ClassVar[int]
+    decision: bytes
+    signature: bytes
+    server_id: str
+    def __init__(self, decision: _Optional[bytes] = ..., signature: _Optional[bytes] = ..., server_id: _Optional[str] = ...) -> None: ...
 
 class StageCommand(_message.Message):
     __slots__ = ("stage", "instruction", "operator_id")

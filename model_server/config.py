@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from model_server.backends.base import BackendError, backend_spec
+from model_server.frame_check import FrameLimits
 from services.config import ConfigError, ZenohConfig, require_positive
 
 
@@ -32,6 +33,12 @@ class ServerConfig:
     cohort_wait_s: float = 0.002
     # Most requests that may wait (one per cart); past it a request is refused at once as overloaded.
     max_queue: int = 64
+    # Largest frame accepted by every front end (Zenoh and HTTP), bytes of JPEG; past it the request is
+    # refused at once (DECISION_BAD_REQUEST over Zenoh, 413 over HTTP).
+    max_frame_bytes: int = 4 * 1024 * 1024
+    # Largest frame accepted, pixels as the JPEG's header declares them (read before any decoding, so a
+    # decompression bomb costs microseconds): 4096×4096.
+    max_frame_pixels: int = 4096 * 4096
     # HTTP API and /metrics port; 0 turns HTTP off.
     http_port: int = 0
     # Loopback by default. Beyond loopback the server refuses to start without TLS (the two files below)
@@ -58,7 +65,15 @@ class ServerConfig:
 
     def validate(self) -> None:
         self.zenoh.validate()
-        require_positive(self, "max_batch_size", "max_queue", "warm_up_decisions", "cart_state_stale_s")
+        require_positive(
+            self,
+            "max_batch_size",
+            "max_queue",
+            "warm_up_decisions",
+            "cart_state_stale_s",
+            "max_frame_bytes",
+            "max_frame_pixels",
+        )
         if self.version and not self.registry:
             raise ConfigError(f"version = {self.version!r} needs registry = the registry directory")
         try:
@@ -67,6 +82,9 @@ class ServerConfig:
             raise ConfigError(f"backend: {exc}") from exc
         if spec.needs_model and not self.model and not self.version:
             raise ConfigError(f"backend {self.backend!r} needs model = the model directory (--model DIR)")
+
+    def frame_limits(self) -> FrameLimits:
+        return FrameLimits(max_bytes=self.max_frame_bytes, max_pixels=self.max_frame_pixels)
 
     def backend_options(self) -> dict[str, object]:
         """Constructor arguments of the chosen backend: the model settings its registry entry takes."""

@@ -1,15 +1,24 @@
 """The engine: one request queue that every front end feeds, micro-batched across carts.
 
+``submit`` checks each request at once, before it is queued: a known stage, and a frame that passes
+``model_server.frame_check`` (a JPEG by its magic bytes, within the byte and pixel limits read from its
+header); anything else is answered ``DECISION_BAD_REQUEST`` with the limit named, in the caller's
+thread, so no bad frame ever occupies the worker.
+
 A worker thread takes the oldest request, gathers what else is already queued or arrives within
 ``batch_window_s`` (0 by default: batches form while the backend is busy; up to ``max_batch_size``)
 or, without a window, waits at most ``cohort_wait_s`` (2 ms) for the carts of the previous batch to
-resubmit (closed-loop carts would otherwise alternate between two half-size batches), answers at
-once every request whose deadline has already passed
-(``DECISION_DEADLINE_EXCEEDED``, no compute spent), decodes the rest, runs the backend on the batch and
-answers each with a Decision that names the model and carries the server's own timings.
+resubmit (closed-loop carts would otherwise alternate between two half-size batches), decodes the
+JPEGs, runs the backend on the batch and answers each with a Decision that names the model and
+carries the server's own timings.
 
 Deadlines are kept on this host's monotonic clock: a request's deadline is its receipt time plus the
-``deadline_s`` budget the edge put in the Observation, so no clock is compared across hosts.
+``deadline_s`` budget the edge put in the Observation, so no clock is compared across hosts. The
+worker checks it between the stages of a batch: a request expired before its JPEG is decoded or
+before the backend runs is answered ``DECISION_DEADLINE_EXCEEDED`` without that work
+(``outcome="deadline_exceeded"``); one whose answer is ready only after its deadline is answered
+``DECISION_DEADLINE_EXCEEDED`` too, never OK (``outcome="late"``). What one request can cost the
+worker is thus bounded by the pixel limit (decoding) and one backend call.
 
 Model versions: the worker reads the active backend (and the shadow, if any) once per batch, so
 ``swap`` is atomic between batches: a batch already taken finishes on the version it started with,
@@ -29,6 +38,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from model_server.backends.base import GREEDY, Backend, BackendRequest, BackendResult, Sampling
+from model_server.frame_check import FrameLimits, FrameRefused, check_frame
 from model_server.metrics import ServerMetrics
 from model_server.shadow import ShadowTally
 from protos import pb
@@ -47,7 +57,8 @@ class Outcome(enum.StrEnum):
 
     OK = "ok"
     FORMAT_FAILURE = "format_failure"
-    DEADLINE_EXCEEDED = "deadline_exceeded"  # expired before any compute was spent on it
+    DEADLINE_EXCEEDED = "deadline_exceeded"  # expired before the backend ran on it
+    LATE = "late"  # the backend's answer was ready only after the deadline: answered DEADLINE_EXCEEDED
     SUPERSEDED = "superseded"  # a newer frame of the same cart replaced it in the queue
     OVERLOADED = "overloaded"
     CANCELLED = "cancelled"  # the server stopped
@@ -96,8 +107,10 @@ class Engine:
         batch_window_s: float = 0.0,
         max_queue: int = 64,
         cohort_wait_s: float = 0.002,
+        frame_limits: FrameLimits | None = None,
     ) -> None:
         self._backend = backend
+        self.frame_limits = frame_limits if frame_limits is not None else FrameLimits()
         self._shadow: Backend | None = None
         self._in_use: set[int] = set()  # id() of the backends the batch in flight uses
         self.shadow_tally: ShadowTally | None = None
@@ -183,6 +196,10 @@ class Engine:
         now = time.monotonic()
         budget = observation.deadline_s if observation.deadline_s > 0 else 1.0
         item = _Pending(observation, reply, now, now + budget, options)
+        bad = self._bad_request(observation)
+        if bad:
+            self._answer(item, pb.DECISION_BAD_REQUEST, bad, Outcome.BAD_REQUEST)
+            return
         refused = superseded = None
         with self._cond:
             if self._stopping:
@@ -198,6 +215,16 @@ class Engine:
             self._answer(superseded, pb.DECISION_DEADLINE_EXCEEDED, "superseded by a newer frame", Outcome.SUPERSEDED)
         if refused is not None:
             self._answer(refused[0], pb.DECISION_SERVER_ERROR, refused[1], refused[2])
+
+    def _bad_request(self, observation: pb.Observation) -> str:
+        """Why ``observation`` cannot be served at all ("" when it can): checked before it is queued."""
+        if observation.stage not in PB_TO_STAGE:
+            return "observation has no known stage"
+        try:
+            check_frame(observation.jpeg, self.frame_limits)
+        except FrameRefused as exc:
+            return str(exc)
+        return ""
 
     @property
     def queued(self) -> int:
@@ -260,35 +287,35 @@ class Engine:
 
     def _serve(self, batch: list[_Pending], backend: Backend, shadow: Backend | None) -> None:
         start = time.monotonic()
-        live: list[tuple[_Pending, BackendRequest]] = []
+        decoded: list[tuple[_Pending, BackendRequest]] = []
         for item in batch:
-            if start >= item.deadline:
-                self._answer(
-                    item, pb.DECISION_DEADLINE_EXCEEDED, "deadline passed before inference", Outcome.DEADLINE_EXCEEDED
-                )
-                continue
-            stage = PB_TO_STAGE.get(item.observation.stage)
-            if stage is None:
-                self._answer(item, pb.DECISION_SERVER_ERROR, "observation has no known stage", Outcome.BAD_REQUEST)
+            if time.monotonic() >= item.deadline:  # checked before each decode: decoding takes time too
+                self._expired(item, "deadline passed before inference")
                 continue
             try:
                 image = decode_jpeg(item.observation.jpeg)
             except CodecError as exc:
-                self._answer(item, pb.DECISION_SERVER_ERROR, str(exc), Outcome.BAD_REQUEST)
+                self._answer(item, pb.DECISION_BAD_REQUEST, str(exc), Outcome.BAD_REQUEST)
                 continue
             options = item.options or RequestOptions()
             request = BackendRequest(
                 image,
-                Stage(stage),
+                Stage(PB_TO_STAGE[item.observation.stage]),
                 item.observation.instruction,
                 options.sampling,
                 options.max_tokens,
                 _guarded(options.on_text, item.observation.cart_id),
             )
-            live.append((item, request))
+            decoded.append((item, request))
+        preprocessed = time.monotonic()
+        live: list[tuple[_Pending, BackendRequest]] = []
+        for item, request in decoded:  # the decoding of the others may have used up a budget
+            if preprocessed >= item.deadline:
+                self._expired(item, "deadline passed while the batch's frames were decoded")
+            else:
+                live.append((item, request))
         if not live:
             return
-        preprocessed = time.monotonic()
         try:
             results = backend.infer_batch([request for _, request in live])
         except Exception as exc:  # the backend cannot serve: every request gets an explicit error
@@ -350,6 +377,12 @@ class Engine:
             model=pb.ModelRef(name=model.name, version=model.version, digest=model.digest),
         )
 
+    def _expired(self, item: _Pending, why: str) -> None:
+        budget = item.deadline - item.received
+        self._answer(
+            item, pb.DECISION_DEADLINE_EXCEEDED, f"{why} (budget {budget * 1000:.0f} ms)", Outcome.DEADLINE_EXCEEDED
+        )
+
     def _answer(self, item: _Pending, status: pb.DecisionStatus, error: str, outcome: Outcome) -> None:
         decision = self._decision(item)
         decision.status = status
@@ -362,7 +395,12 @@ class Engine:
     ) -> None:
         decision = self._decision(item, backend)
         decision.raw_output = result.raw_output
-        if result.ok and result.target is not None and result.box is not None and result.action is not None:
+        if time.monotonic() >= item.deadline:  # the answer is ready, but too late to be of any use
+            decision.status = pb.DECISION_DEADLINE_EXCEEDED
+            budget = item.deadline - item.received
+            decision.error = f"the answer was ready after the deadline (budget {budget * 1000:.0f} ms)"
+            outcome = Outcome.LATE
+        elif result.ok and result.target is not None and result.box is not None and result.action is not None:
             decision.status = pb.DECISION_OK
             decision.target = TARGET_TO_PB[result.target]
             decision.bbox.CopyFrom(box_to_pb(result.box))

@@ -33,13 +33,10 @@ engine 503. Remote images (``http://…`` URLs) are refused: the server never fe
 Limits, checked before anything reaches the engine, so no request can occupy its worker for long:
 
 * the request body is at most ``MAX_BODY_BYTES`` (8 MiB), else 413 before it is buffered;
-* the decoded image is at most ``MAX_IMAGE_BYTES`` (4 MiB), else 413;
-* the image must be a JPEG (PNG and other formats are 400) whose header declares at most
-  ``MAX_IMAGE_PIXELS`` (4096×4096) and at least 1×1 pixels, read from the frame header without
-  decoding: a decompression bomb (a few hundred bytes declaring 20000×20000) is 413, not 1.2 GB of
-  pixels in the engine's worker;
-* the JPEG must be whole (ends with its end-of-image marker): a frame cut off in transit is 400, not
-  a decision on the half-grey image the decoder would make of it;
+* the image passes ``model_server.frame_check.check_frame``, the check the Zenoh front end runs too:
+  at most the server's ``max_frame_bytes`` (4 MiB) and ``max_frame_pixels`` (4096×4096, read from the
+  frame header without decoding: a bomb of a few hundred bytes declaring 20000×20000 is 413), a JPEG
+  by its magic bytes (PNG and other formats are 400) and whole (a frame cut off in transit is 400);
 * ``timeout_s`` is at least ``MIN_TIMEOUT_S`` (0.1 s: no inference plus round trip fits in less) and at
   most 60 s, else 422.
 
@@ -71,6 +68,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from model_server.backends.base import CUT_AT_MAX_TOKENS, Backend, Sampling
 from model_server.decision_schema import format_decision
 from model_server.engine import Engine, RequestOptions
+from model_server.frame_check import FrameLimits, FrameRefused, check_frame
 from model_server.models import ModelHost, ref_of
 from protos import pb
 from services.codec import encode_jpeg
@@ -78,8 +76,6 @@ from services.domain import Action, Stage, Target
 from services.wire import PB_TO_ACTION, PB_TO_TARGET, STAGE_TO_PB, box_from_pb
 
 MAX_BODY_BYTES = 8 * 1024 * 1024
-MAX_IMAGE_BYTES = 4 * 1024 * 1024
-MAX_IMAGE_PIXELS = 4096 * 4096
 MIN_TIMEOUT_S = 0.1
 MAX_CHOICES = 8
 MAX_COMPLETION_TOKENS = 4096
@@ -273,7 +269,7 @@ class _BodyTooLarge(Exception):
 
 
 def _too_large_message(limit: int) -> str:
-    return f"the request body is larger than {limit} bytes: send one JPEG frame of at most {MAX_IMAGE_BYTES} bytes"
+    return f"the request body is larger than {limit} bytes: send one JPEG frame"
 
 
 class _BodyLimit:
@@ -308,60 +304,7 @@ class _BodyLimit:
         await self.app(scope, counted, send)
 
 
-# Markers of the JPEG frame header (SOF0–SOF15 less DHT, JPG and DAC) and those without a length field.
-_SOF_MARKERS = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF})
-_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})
-
-
-def _jpeg_frame_size(jpeg: bytes) -> tuple[int, int]:
-    """(width, height) as the JPEG's frame header declares them, read without decoding.
-
-    Raises ``HTTPException`` 400 for anything that is not a JPEG or whose header is cut short."""
-    if jpeg.startswith(b"\x89PNG"):
-        raise HTTPException(400, "the image is a PNG: send the frame as a JPEG (data:image/jpeg;base64,…)")
-    if not jpeg.startswith(b"\xff\xd8"):
-        raise HTTPException(400, "the image is not a JPEG: it does not start with the JPEG start-of-image marker")
-    pos = 2
-    while pos + 4 <= len(jpeg):
-        if jpeg[pos] != 0xFF:
-            raise HTTPException(400, f"the JPEG header is corrupt: no segment marker at byte {pos}")
-        marker = jpeg[pos + 1]
-        if marker == 0xFF:  # fill byte before a marker
-            pos += 1
-            continue
-        if marker in _STANDALONE_MARKERS:
-            pos += 2
-            continue
-        if marker in (0xD8, 0xD9, 0xDA):
-            raise HTTPException(400, "the JPEG is corrupt: its image data starts before its frame header")
-        length = int.from_bytes(jpeg[pos + 2 : pos + 4], "big")
-        if length < 2:
-            raise HTTPException(400, f"the JPEG header is corrupt: a segment of length {length} at byte {pos}")
-        if marker in _SOF_MARKERS and pos + 9 <= len(jpeg):
-            height = int.from_bytes(jpeg[pos + 5 : pos + 7], "big")
-            width = int.from_bytes(jpeg[pos + 7 : pos + 9], "big")
-            return width, height
-        pos += 2 + length
-    raise HTTPException(400, "the JPEG is truncated: it ends before its frame header")
-
-
-def _check_jpeg(jpeg: bytes) -> None:
-    """Refuse, before decoding, what would waste the engine's worker: not a JPEG, a bomb, a cut-off frame."""
-    width, height = _jpeg_frame_size(jpeg)
-    if width == 0 or height == 0:
-        raise HTTPException(400, f"the JPEG declares a {width}×{height} frame: it has no pixels")
-    if width * height > MAX_IMAGE_PIXELS:
-        raise HTTPException(
-            413,
-            f"the JPEG declares {width}×{height} pixels, more than the {MAX_IMAGE_PIXELS} (4096×4096) this server"
-            " decodes: send the endoscope frame at its native size",
-        )
-    # Padding after the end-of-image marker (zeros, 0xFF) is tolerated; a missing marker is not.
-    if not jpeg.rstrip(b"\x00\xff").endswith(b"\xff\xd9"):
-        raise HTTPException(400, "the JPEG is truncated: it has no end-of-image marker (was the frame cut off?)")
-
-
-def _decode_image(url: str) -> bytes:
+def _decode_image(url: str, limits: FrameLimits) -> bytes:
     if url.startswith(("http://", "https://")):
         raise HTTPException(400, "remote image URLs are not fetched: send the frame as a base64 data URL")
     if url.startswith("data:"):
@@ -374,15 +317,14 @@ def _decode_image(url: str) -> bytes:
         raw = base64.b64decode(data, validate=True)
     except (binascii.Error, ValueError) as exc:
         raise HTTPException(400, "the image is not valid base64") from exc
-    if not raw:
-        raise HTTPException(400, "the image is empty")
-    if len(raw) > MAX_IMAGE_BYTES:
-        raise HTTPException(413, f"the image is larger than {MAX_IMAGE_BYTES} bytes")
-    _check_jpeg(raw)
+    try:  # the same check as every other front end's (model_server.frame_check)
+        check_frame(raw, limits)
+    except FrameRefused as exc:
+        raise HTTPException(413 if exc.too_large else 400, str(exc)) from exc
     return raw
 
 
-def _observation(body: ChatCompletionRequest) -> pb.Observation:
+def _observation(body: ChatCompletionRequest, limits: FrameLimits) -> pb.Observation:
     user = [m for m in body.messages if m.role == "user"]
     if not user:
         raise HTTPException(400, "no user message: send the frame and the instruction as the user's message")
@@ -396,7 +338,7 @@ def _observation(body: ChatCompletionRequest) -> pb.Observation:
         cart_id=f"http-{uuid.uuid4().hex[:12]}",  # every HTTP request stands alone: nothing supersedes it
         stage=STAGE_TO_PB[Stage.parse(body.stage)],
         instruction=instruction or Stage.parse(body.stage).instruction,
-        jpeg=_decode_image(images[0]),
+        jpeg=_decode_image(images[0], limits),
         deadline_s=body.timeout_s,
     )
 
@@ -532,9 +474,10 @@ def _check_decision(decision: pb.Decision) -> None:
     """Raise the HTTP error of a decision that is not an answer (expired, refused, the backend failed)."""
     if decision.status == pb.DECISION_DEADLINE_EXCEEDED:
         raise HTTPException(504, decision.error or "deadline passed before inference")
+    if decision.status == pb.DECISION_BAD_REQUEST:
+        raise HTTPException(400, decision.error)
     if decision.status == pb.DECISION_SERVER_ERROR:
-        code = 400 if "JPEG" in decision.error or "image" in decision.error else 503
-        raise HTTPException(code, decision.error)
+        raise HTTPException(503, decision.error)
 
 
 def _sse(event: dict[str, Any]) -> str:
@@ -690,7 +633,7 @@ def create_app(
         if (reason := _unsupported(body, backend)) is not None:
             raise HTTPException(400, reason)
         try:
-            observation = _observation(body)
+            observation = _observation(body, engine.frame_limits)
         except ValueError as exc:  # Stage.parse
             raise HTTPException(400, str(exc)) from exc
         events = _Events(asyncio.get_running_loop(), body.timeout_s + 1.0)

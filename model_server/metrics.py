@@ -30,8 +30,9 @@ class ServerMetrics:
         self.inference_time = seconds("inference_time", "Backend time per batch (preprocess, prefill, decode).")
         self.requests = Counter(
             "bilivla_server_requests_total",
-            "Requests by outcome: ok, format_failure, deadline_exceeded, superseded, overloaded, cancelled, "
-            "bad_request, error.",
+            "Requests by outcome: ok, format_failure, deadline_exceeded (expired before the backend ran), late "
+            "(answered after its deadline: DEADLINE_EXCEEDED, never ok), superseded, overloaded, cancelled, "
+            "bad_request (refused before decoding: not a JPEG, over a byte or pixel limit), error.",
             ["outcome"],
             registry=registry,
         )

@@ -63,6 +63,7 @@ class ModelServer:
             config.batch_window_s,
             config.max_queue,
             config.cohort_wait_s,
+            frame_limits=config.frame_limits(),
         )
         self.host = ModelHost(
             self.engine,

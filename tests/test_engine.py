@@ -14,7 +14,7 @@ from prometheus_client import CollectorRegistry
 
 from edge_agent.inference import InferenceClient
 from model_server.backends.base import Backend, BackendRequest, BackendResult, ModelInfo
-from model_server.engine import Engine, RequestOptions
+from model_server.engine import Engine, RequestOptions, _Pending
 from model_server.metrics import ServerMetrics
 from model_server.zenoh_frontend import ZenohFrontend
 from protos import pb
@@ -27,7 +27,8 @@ pytestmark = pytest.mark.timeout(60)
 class ScriptedBackend(Backend):
     name = "scripted"
 
-    def __init__(self, delay_s: float = 0.0, fail_every: int = 0) -> None:
+    def __init__(self, delay_s: float = 0.0, fail_every: int = 0, shape: tuple[int, ...] = (48, 64, 3)) -> None:
+        self.shape = shape
         self.delay_s = delay_s
         self.fail_every = fail_every
         self.batches: list[int] = []
@@ -46,7 +47,7 @@ class ScriptedBackend(Backend):
             if self.fail_every and self.calls % self.fail_every == 0:
                 out.append(BackendResult(ok=False, raw_output="{garbage", error="unterminated object"))
             else:
-                assert request.image.shape == (48, 64, 3)
+                assert request.image.shape == self.shape
                 out.append(
                     BackendResult(
                         ok=True,
@@ -149,7 +150,7 @@ def test_format_failure_and_bad_jpeg_are_explicit() -> None:
         time.sleep(0.01)
     by_seq = {d.seq: d for d in got}
     assert by_seq[1].status == pb.DECISION_FORMAT_FAILURE and by_seq[1].raw_output == "{garbage"
-    assert by_seq[2].status == pb.DECISION_SERVER_ERROR and "JPEG" in by_seq[2].error
+    assert by_seq[2].status == pb.DECISION_BAD_REQUEST and "not a JPEG" in by_seq[2].error
     engine.stop()
 
 
@@ -451,3 +452,102 @@ def test_text_streams_to_its_request_only_from_the_active_version_and_a_failing_
     assert [text for cart, text in events if cart == "cart-b"] == [f"decision {pb.DECISION_OK}"]
     assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "ok"}) == 2
     assert [r.getMessage() for r in caplog.records] == ["could not stream text for cart-b: no more of it is sent"]
+
+
+def _frame_with_header(width: int, height: int) -> bytes:
+    """A small real JPEG whose frame header is rewritten to declare width × height (a decompression bomb)."""
+    jpeg = bytearray(encode_jpeg(np.full((8, 8, 3), 100, np.uint8)))
+    sof = jpeg.index(b"\xff\xc0")
+    jpeg[sof + 5 : sof + 7] = height.to_bytes(2, "big")
+    jpeg[sof + 7 : sof + 9] = width.to_bytes(2, "big")
+    return bytes(jpeg)
+
+
+def _png() -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.zeros((48, 64, 3), np.uint8))
+    assert ok
+    return buf.tobytes()
+
+
+@pytest.mark.parametrize(
+    ("jpeg", "stage", "names"),
+    [
+        (_frame_with_header(20000, 20000), pb.STAGE_LUMEN_TRAVERSAL, "20000×20000 pixels"),
+        (b"", pb.STAGE_LUMEN_TRAVERSAL, "empty"),
+        (b"\xff\xd8" + b"\x00" * 600, pb.STAGE_LUMEN_TRAVERSAL, "corrupt"),
+        (encode_jpeg(np.full((48, 64, 3), 120, np.uint8))[:-2], pb.STAGE_LUMEN_TRAVERSAL, "truncated"),
+        (b"\xff\xd8" + b"\x01" * (5 * 1024 * 1024), pb.STAGE_LUMEN_TRAVERSAL, "max_frame_bytes"),
+        (encode_jpeg(np.full((48, 64, 3), 120, np.uint8)), pb.STAGE_UNSPECIFIED, "no known stage"),
+    ],
+    ids=["bomb", "empty", "corrupt-header", "truncated", "too-many-bytes", "no-stage"],
+)
+def test_a_bad_request_is_refused_at_once_before_any_decoding(jpeg: bytes, stage: int, names: str) -> None:
+    """The engine's one check (model_server/frame_check.py) runs in ``submit``: the reply comes before
+    ``submit`` returns, names the limit, and the backend never sees the request."""
+    registry = CollectorRegistry()
+    backend = ScriptedBackend()
+    engine = _engine(backend, registry)
+    observation = _observation(1)
+    observation.jpeg, observation.stage = jpeg, stage  # type: ignore[assignment]
+    got: list[pb.Decision] = []
+    started = time.perf_counter()
+    engine.submit(observation, got.append)
+    elapsed = time.perf_counter() - started
+    assert len(got) == 1 and got[0].status == pb.DECISION_BAD_REQUEST
+    assert names in got[0].error, got[0].error
+    assert elapsed < 0.05, f"refusing took {elapsed * 1000:.1f} ms"
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "bad_request"}) == 1
+    # The next good frame is answered at once, as if nothing had happened.
+    done = threading.Event()
+    engine.submit(_observation(2), lambda d: (got.append(d), done.set()))
+    assert done.wait(5) and got[1].status == pb.DECISION_OK
+    assert backend.calls == 1
+    engine.stop()
+
+
+def test_a_png_is_refused_by_its_magic_bytes_whatever_the_observation_says() -> None:
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(), registry)
+    observation = _observation(1)
+    observation.jpeg = _png()
+    got: list[pb.Decision] = []
+    engine.submit(observation, got.append)
+    assert got[0].status == pb.DECISION_BAD_REQUEST and "PNG" in got[0].error
+    engine.stop()
+
+
+def test_an_answer_ready_after_the_deadline_is_late_never_ok() -> None:
+    registry = CollectorRegistry()
+    engine = _engine(ScriptedBackend(delay_s=0.3), registry)
+    done = threading.Event()
+    got: list[pb.Decision] = []
+    engine.submit(_observation(1, deadline_s=0.1), lambda d: (got.append(d), done.set()))
+    assert done.wait(5)
+    assert got[0].status == pb.DECISION_DEADLINE_EXCEEDED and "after the deadline" in got[0].error
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "late"}) == 1
+    assert registry.get_sample_value("bilivla_server_requests_total", {"outcome": "ok"}) is None
+    engine.stop()
+
+
+def test_work_that_expires_while_its_batch_is_decoded_gets_no_inference() -> None:
+    """Between the stages of a batch: a request still alive when the batch starts but expired once the
+    batch's frames are decoded (here behind a 4096×4096 frame) is answered DEADLINE_EXCEEDED and never
+    reaches the backend."""
+    registry = CollectorRegistry()
+    backend = ScriptedBackend(shape=(4096, 4096, 3))
+    engine = Engine(backend, "gpu-1", ServerMetrics(registry))  # not started: the batch is served here
+    gradient = np.dstack([np.tile(np.linspace(0, 255, 4096).astype(np.uint8), (4096, 1))] * 3)
+    big = _observation(1, deadline_s=30, cart_id="big")
+    big.jpeg = encode_jpeg(np.ascontiguousarray(gradient))
+    got: dict[str, pb.Decision] = {}
+    now = time.monotonic()
+    # Alive when its turn to be decoded comes, but only 20 ms of budget: the big frame's decoding takes longer.
+    short = _Pending(_observation(2, cart_id="short"), lambda d: got.update(short=d), now, now + 0.02)
+    whole = _Pending(big, lambda d: got.update(big=d), now, now + 30)
+    engine._serve([short, whole], backend, None)
+    assert got["short"].status == pb.DECISION_DEADLINE_EXCEEDED
+    assert "while the batch's frames were decoded" in got["short"].error
+    assert got["big"].status == pb.DECISION_OK
+    assert backend.calls == 1, "only the live request reaches the backend"

@@ -29,6 +29,7 @@ from edge_agent.motors import CanopenMotorBus, DriveFaultError, DriveFaultKind, 
 from edge_agent.records import EdgeSubscriber
 from edge_agent.supervisor import Supervisor
 from edge_agent.telemetry import MetricsSubscriber, ZenohTelemetry
+from edge_agent.transition_log import TransitionLog
 from services.domain import Stage
 from services.metrics import serve_metrics
 from services.processes import ProcessGroup, free_port, wait_port
@@ -180,6 +181,7 @@ def build_edge(
     supervisor = Supervisor.from_config(config)
     # The mode gauge follows every transition, not only those that command the drives.
     supervisor.add_listener(lambda t: metrics.mode.set(MODE_VALUES[t.after.mode]))
+    supervisor.add_listener(TransitionLog(supervisor.settings))  # the text log: docker logs tells what happened
     agent = EdgeAgent(config, session, camera, motors, supervisor, subs)
     telemetry = ZenohTelemetry(session, config.cart_id, preview_fps=config.telemetry.preview_fps)
     telemetry.attach(agent)

@@ -55,11 +55,12 @@ from edge_agent.supervisor import (
     WallContactChanged,
 )
 from edge_agent.telemetry import edge_state_message
+from edge_agent.transition_log import RateLimiter, suppressed_note
 from edge_agent.wall_contact import WallContactDetector
 from protos import pb
 from services import keys
 from services.codec import encode_jpeg
-from services.domain import Joints, Mode
+from services.domain import FallbackReason, Joints, Mode
 from services.wire import PB_TO_CONTROL, PB_TO_STAGE, STAGE_TO_PB, joints_to_pb
 
 log = logging.getLogger(__name__)
@@ -107,6 +108,7 @@ class EdgeAgent:
         self._decl: list[object] = []
         self.steps = 0
         self.model: pb.ModelRef = pb.ModelRef()
+        self._request_log = RateLimiter()
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -354,6 +356,7 @@ class EdgeAgent:
         else:
             assert result.failure is not None
             event = RequestFailed(epoch, seq, result.failure)
+        self._log_request(seq, result)
         self._act(event, StepSource.STEP, result=result, frame=frame, jpeg=jpeg)
 
     def _drives_ready(self) -> bool:
@@ -366,6 +369,33 @@ class EdgeAgent:
             self._act(DriveFault(str(exc)), StepSource.DRIVE)
             return False
         return True
+
+    def _log_request(self, seq: int, result: InferenceResult) -> None:
+        """A failed request and every reply refused as unauthenticated or conflicting, rate-limited per
+        reason (the supervisor's own line says what it did about it)."""
+        if result.failure is not None:
+            allowed, suppressed = self._request_log.allow(("failed", result.failure))
+            if allowed:
+                log.warning(
+                    "request seq %d: no valid decision (%s) after %.0f ms: %s%s",
+                    seq,
+                    result.failure.value,
+                    result.latency_s * 1000,
+                    result.detail,
+                    suppressed_note(suppressed),
+                )
+        for reason in (FallbackReason.UNAUTHENTICATED, FallbackReason.CONFLICTING_REPLIES):
+            if result.discarded[reason] and result.failure is not reason:
+                allowed, suppressed = self._request_log.allow(("discarded", reason))
+                if allowed:
+                    log.warning(
+                        "request seq %d: %d %s repl%s refused%s",
+                        seq,
+                        result.discarded[reason],
+                        reason.value,
+                        "y" if result.discarded[reason] == 1 else "ies",
+                        suppressed_note(suppressed),
+                    )
 
     # ---------------------------------------------------------------- telemetry
     def _notify(self, record: StepRecord) -> None:

@@ -52,6 +52,7 @@ SOAK_S ?= 600
 bench: setup
 	$(PY) bench/loop_latency.py --out artifacts/bench/loop_latency.json
 	$(PY) bench/edge_soak.py --duration $(SOAK_S) --out artifacts/bench/edge_soak.json
+	$(PY) bench/decision_signing.py --out artifacts/bench/decision_signing.json
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
 	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json

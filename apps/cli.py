@@ -159,6 +159,7 @@ def serve(
     from model_server.registry import RegistryError
     from model_server.server import ModelServer
     from services.http_bind import HttpBindError
+    from services.signing import SigningKeyError
     from services.zenoh_session import ZenohConnectError
 
     direct = {
@@ -176,7 +177,7 @@ def serve(
     stop = _stop_event()
     try:
         ModelServer(conf).run(stop)
-    except (BackendError, RegistryError, ZenohConnectError, HttpBindError) as exc:
+    except (BackendError, RegistryError, ZenohConnectError, HttpBindError, SigningKeyError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
 
@@ -496,6 +497,8 @@ def _format_status(status: Any) -> str:
         f"server {status.server_id}: active {ref(status.active)} ({status.active.digest[:12]}), "
         f"previous {ref(status.previous)}, shadow {ref(status.shadow)}"
     ]
+    if status.active.name:
+        lines.append(f'a cart pins it with accept_models = ["{ref(status.active)}@{status.active.digest}"]')
     if status.message:
         lines.append(status.message)
     header = f"{'VERSION':<28} {'STATE':<10} {'BACKEND':<10} {'CREATED':<21} {'LOAD s':>6}"

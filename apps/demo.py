@@ -26,6 +26,7 @@ from services.config import ZenohConfig
 from services.domain import ControlCommand, Stage
 from services.operator import CartLink
 from services.processes import ProcessGroup, free_port, wait_port
+from services.signing import throwaway_keys
 from services.stats import percentile
 from services.wire import (
     PB_TO_ACTION,
@@ -44,6 +45,7 @@ log = logging.getLogger("bilivla.demo")
 
 STAGES = (Stage.ENTRY_NAVIGATION, Stage.LUMEN_TRAVERSAL, Stage.CALCULUS_LOCALISATION)
 CART = "demo-cart"
+SERVER = "demo-server"
 
 
 @dataclass
@@ -145,10 +147,15 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
         "backend": "reference (classical baseline, not BiliVLA)",
         "stages": [],
     }
+    # The product path with throwaway keys: the server signs every decision and the edge verifies them.
+    server_keys = throwaway_keys(options.out / "keys", [SERVER])
+    signing_key = options.out / "keys" / f"server-{SERVER}-decision-key.pem"
     with ProcessGroup(options.out / "logs") as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(router_port, 15.0, router)
-        procs.start("server", ["serve", "--connect", endpoint, "--server-id", "demo-server"])
+        procs.start(
+            "server", ["serve", "--connect", endpoint, "--server-id", SERVER, "--set", f"signing_key={signing_key}"]
+        )
         procs.start(
             "edge",
             [
@@ -168,6 +175,8 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
                 "0",
                 "--set",
                 f"recorder.directory={options.out / 'recordings'}",  # the flight recorder's MCAP files
+                "--set",
+                f"trust.server_keys_file={server_keys}",
                 *SIM_CAN_ARGS,
                 *SIM_CAMERA_ARGS,
                 *options.edge_args,

@@ -24,12 +24,14 @@ from prometheus_client import CollectorRegistry
 from edge_agent.agent import EdgeAgent
 from edge_agent.camera import CameraError, CameraSource, open_camera
 from edge_agent.config import EdgeConfig
+from edge_agent.inference import DecisionTrust
 from edge_agent.metrics import MODE_VALUES, EdgeMetrics
 from edge_agent.motors import CanopenMotorBus, DriveFaultError, DriveFaultKind, MotorError
 from edge_agent.records import EdgeSubscriber
 from edge_agent.supervisor import Supervisor
 from edge_agent.telemetry import MetricsSubscriber, ZenohTelemetry
 from edge_agent.transition_log import TransitionLog
+from services.config import ConfigError
 from services.domain import Stage
 from services.metrics import serve_metrics
 from services.processes import ProcessGroup, free_port, wait_port
@@ -162,9 +164,14 @@ def build_edge(
 ) -> EdgeProcess:
     """Build (not start) the edge agent on the devices the config names (``camera``: a source built by
     the caller instead, as the in-process test harness does). Raises ``EdgeStartError`` naming what is
-    missing."""
+    missing (a device, or the pinned server keys of ``trust``)."""
+    try:
+        trust = DecisionTrust.from_config(config)
+    except ConfigError as exc:
+        raise EdgeStartError(str(exc)) from exc
     registry = registry if registry is not None else CollectorRegistry()
     metrics = EdgeMetrics(registry, config.decision_deadline_s)
+    metrics.decision_verification.set(1 if trust.verifier.verify else 0)
     closers: list[Any] = []
     subs: list[EdgeSubscriber] = [MetricsSubscriber(metrics), *(subscribers or [])]
     if camera is None:
@@ -182,7 +189,7 @@ def build_edge(
     # The mode gauge follows every transition, not only those that command the drives.
     supervisor.add_listener(lambda t: metrics.mode.set(MODE_VALUES[t.after.mode]))
     supervisor.add_listener(TransitionLog(supervisor.settings))  # the text log: docker logs tells what happened
-    agent = EdgeAgent(config, session, camera, motors, supervisor, subs)
+    agent = EdgeAgent(config, session, camera, motors, supervisor, subs, trust=trust)
     telemetry = ZenohTelemetry(session, config.cart_id, preview_fps=config.telemetry.preview_fps)
     telemetry.attach(agent)
     closers.append(telemetry.close)

@@ -42,6 +42,7 @@ from protos import pb  # noqa: E402
 from services import keys  # noqa: E402
 from services.config import ZenohConfig  # noqa: E402
 from services.processes import ProcessGroup, free_port, wait_port  # noqa: E402
+from services.signing import throwaway_keys  # noqa: E402
 from services.stats import percentile  # noqa: E402
 from services.zenoh_session import open_session  # noqa: E402
 
@@ -109,7 +110,12 @@ class ConsoleStack:
     def start(self, timeout_s: float = 60.0) -> None:
         router = self.procs.start("router", ["router", "--listen", self.endpoint])
         wait_port(self.router_port, 15.0, router)
-        self.procs.start("server", ["serve", "--connect", self.endpoint, "--server-id", f"{self.cart_id}-server"])
+        # The product path with throwaway keys: the server signs every decision, the edge verifies.
+        server_id = f"{self.cart_id}-server"
+        server_keys = throwaway_keys(self.log_dir / "keys", [server_id])
+        signing_key = self.log_dir / "keys" / f"server-{server_id}-decision-key.pem"
+        serve = ["serve", "--connect", self.endpoint, "--server-id", server_id, "--set", f"signing_key={signing_key}"]
+        self.procs.start("server", serve)
         deadline = min(0.25, 0.6 / self.step_hz)
         self.procs.start(
             "edge",
@@ -117,6 +123,7 @@ class ConsoleStack:
                 "edge", "--sim", "--sim-seed", str(self.seed), "--cart-id", self.cart_id, "--connect", self.endpoint,
                 "--step-hz", str(self.step_hz), "--deadline", str(deadline), "--metrics-port", "0",
                 "--set", f"recorder.directory={self.log_dir / 'recordings'}",
+                "--set", f"trust.server_keys_file={server_keys}",
                 *SIM_CAN_ARGS, *SIM_LOAD_ARGS,
             ],
         )  # fmt: skip

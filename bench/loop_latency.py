@@ -172,6 +172,7 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
     from services.processes import free_port
     from services.zenoh_session import client_config, open_session, router_config
     from tests.sim_harness import ScriptedServer
+    from tests.trust import pinned
 
     port = free_port()
     router = open_session(router_config(port))
@@ -193,6 +194,7 @@ def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz:
             "supervisor.max_fallback_retreat_rad": 1e9,
             "kinematics.theta_z_min_rad": -1e6,
             "can.heartbeat_period_s": 0.1,  # see apps.demo.SIM_CAN_ARGS
+            "trust.server_keys": pinned(),  # the scripted server signs as a model server does
         },
     )
     cart = SimulatedCart(config.can)
@@ -240,9 +242,7 @@ def bench_wall_contact(trials: int) -> dict[str, Any]:
 
     camera = ToggleCamera(endoscope_like_frame(), contact_frame())
     # The model says "stop" (no motion) and is slow: only the local detector can react in time.
-    agent, cart, close = _agent(
-        lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP).SerializeToString())], camera, 0.2, 2.0
-    )
+    agent, cart, close = _agent(lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP))], camera, 0.2, 2.0)
     recorder = _Records()
     agent.subscribers.append(recorder)
     reactions: list[float] = []

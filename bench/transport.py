@@ -22,6 +22,7 @@ from services.config import ZenohConfig
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
 from tests.sim_harness import decision
+from tests.trust import SERVER_KEY, seal, trust_for
 
 
 def time_calls(fn: Callable[[], object], count: int, warmup: int = 20) -> list[float]:
@@ -36,9 +37,10 @@ def time_calls(fn: Callable[[], object], count: int, warmup: int = 20) -> list[f
 
 
 class ZenohPair:
-    """A server session (a queryable answering a canned Decision) and the edge's InferenceClient,
-    either both clients of a router (``via_router``, the demo's layout: two hops) or two peers on one
-    direct TCP link (like the websocket baseline's single connection)."""
+    """A server session (a queryable answering a canned Decision, hashed and signed as the model server's
+    front end does) and the edge's InferenceClient (verifying it), either both clients of a router
+    (``via_router``, the demo's layout: two hops) or two peers on one direct TCP link (like the
+    websocket baseline's single connection)."""
 
     def __init__(self, deadline_s: float = 0.25, via_router: bool = True) -> None:
         port = free_port()
@@ -57,7 +59,7 @@ class ZenohPair:
         self.channel = self.queryable.handler
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
-        self.client = InferenceClient(self.edge, "bench", "cart-1", deadline_s)
+        self.client = InferenceClient(self.edge, "bench", "cart-1", deadline_s, trust_for([("bench", SERVER_KEY)]))
         end = time.monotonic() + 5
         while not self.client.liveness.alive and time.monotonic() < end:
             time.sleep(0.01)
@@ -72,8 +74,9 @@ class ZenohPair:
 
     @staticmethod
     def _answer(query: zenoh.Query) -> None:
-        obs = pb.Observation.FromString(query.payload.to_bytes() if query.payload is not None else b"")
-        query.reply(query.key_expr, decision(obs).SerializeToString(), express=True)
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        obs = pb.Observation.FromString(raw)
+        query.reply(query.key_expr, seal(decision(obs), raw, "bench"), express=True)
         query.drop()
 
     def close(self) -> None:

@@ -37,7 +37,7 @@ from google.protobuf.message import DecodeError, Message
 
 from edge_agent.camera import CameraSource, CameraStaleError, Frame
 from edge_agent.config import EdgeConfig
-from edge_agent.inference import InferenceClient, InferenceResult
+from edge_agent.inference import DecisionTrust, InferenceClient, InferenceResult
 from edge_agent.motors import DriveFaultError, MotorBus, MotorError
 from edge_agent.records import EdgeSubscriber, StepRecord, StepSource
 from edge_agent.supervisor import (
@@ -80,8 +80,12 @@ class EdgeAgent:
         supervisor: Supervisor,
         subscribers: list[EdgeSubscriber] | None = None,
         wall_detector: Callable[[object], bool] | None = None,
+        trust: DecisionTrust | None = None,
     ) -> None:
         self.config = config
+        # Whose decisions this cart executes (pinned server keys, accepted models); from the config
+        # at start when not given.
+        self.trust = trust
         self.session = session
         self.camera = camera
         self.motors = motors
@@ -125,7 +129,15 @@ class EdgeAgent:
         self.camera.start()
         # Nothing is offered to operators before the camera delivers: autonomy must never start blind.
         self.camera.wait_first_frame(self.config.camera.first_frame_timeout_s)
-        self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s, cfg.accept_models)
+        trust = self.trust if self.trust is not None else DecisionTrust.from_config(cfg)
+        if not trust.verifier.verify:
+            log.warning(
+                "DECISIONS ARE NOT VERIFIED: trust.verify_decisions = false, so any participant of this Zenoh "
+                "network can answer for a model server; only for a plain-TCP development setup"
+            )
+        else:
+            log.info("decisions must be signed by one of: %s", ", ".join(sorted(trust.verifier.server_keys)))
+        self._client = InferenceClient(self.session, cfg.pool, cfg.cart_id, cfg.decision_deadline_s, trust)
         self._decl += [
             self.session.declare_subscriber(keys.stage(cfg.cart_id), self._on_stage),
             self.session.declare_subscriber(keys.control(cfg.cart_id), self._on_control),

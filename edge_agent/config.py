@@ -5,10 +5,15 @@ The comment above a field is its documentation (``bilivla edge --set key=value``
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from services.cart import DEFAULT_DRIVES, DriveSpec
 from services.config import ConfigError, ZenohConfig, require_positive
+from services.signing import SigningKeyError, parse_server_keys
 
 
 @dataclass
@@ -189,6 +194,66 @@ class TelemetryConfig:
 
 
 @dataclass
+class TrustConfig:
+    """Which model servers' decisions this cart executes (``services.signing``)."""
+
+    # Verify every decision's Ed25519 signature against the key pinned for the server that sent it,
+    # before anything else reads the reply. Off only for a plain-TCP development setup: the edge then
+    # logs a warning at start and exports bilivla_edge_decision_verification 0.
+    verify_decisions: bool = True
+    # Pinned servers, "<server id>:<Ed25519 public key, base64>" (`bilivla certs init` prints them).
+    server_keys: list[str] = field(default_factory=list)
+    # A TOML file with more of them (`server_keys = [...]`), read at start: `bilivla certs init DIR`
+    # writes DIR/server-keys.toml for every server it issues.
+    server_keys_file: str = ""
+
+    def validate(self) -> None:
+        try:
+            parse_server_keys(self.server_keys)
+        except SigningKeyError as exc:
+            raise ConfigError(f"trust.server_keys: {exc}") from exc
+
+    def pinned_keys(self) -> dict[str, Ed25519PublicKey]:
+        """The pinned keys, ``server_keys`` and those of ``server_keys_file`` (read now, at the edge's
+        start). Raises ``ConfigError`` naming the file or the entry, or when verification is on and no
+        server is pinned (nothing could ever move the cart)."""
+        if self.verify_decisions and not self.server_keys and not self.server_keys_file:
+            raise ConfigError(
+                "trust.verify_decisions is on but no model server is pinned: set trust.server_keys_file to "
+                "the server-keys.toml of `bilivla certs init` (or list trust.server_keys), or set "
+                "trust.verify_decisions = false for a plain-TCP development setup"
+            )
+        entries = list(self.server_keys)
+        if self.server_keys_file:
+            path = Path(self.server_keys_file)
+            try:
+                listed = tomllib.loads(path.read_text()).get("server_keys", [])
+            except (OSError, tomllib.TOMLDecodeError) as exc:
+                raise ConfigError(f"trust.server_keys_file {path}: {exc}") from exc
+            if not isinstance(listed, list) or not all(isinstance(e, str) for e in listed):
+                raise ConfigError(f"trust.server_keys_file {path}: server_keys must be a list of strings")
+            entries += listed
+        try:
+            return parse_server_keys(entries)
+        except SigningKeyError as exc:
+            raise ConfigError(f"trust.server_keys: {exc}") from exc
+
+
+def parse_accepted_model(entry: str) -> tuple[str, str]:
+    """``"name/version@digest"`` → ("name/version", digest). Raises ``ConfigError``."""
+    ref, _, digest = entry.partition("@")
+    name, _, version = ref.partition("/")
+    if not name or not version or "/" in version:
+        raise ConfigError(f"accept_models entry {entry!r} must be name/version@digest, e.g. 'bilivla/1.2@<sha256>'")
+    if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+        raise ConfigError(
+            f"accept_models entry {entry!r} must pin the model's full digest (64 lowercase hex digits after '@'): "
+            "`bilivla model status` prints it"
+        )
+    return ref, digest
+
+
+@dataclass
 class EdgeConfig:
     cart_id: str = "cart-1"
     # Inference pool the cart queries: bilivla/infer/<pool>.
@@ -198,8 +263,9 @@ class EdgeConfig:
     # Time from request to a valid decision before the supervisor falls back, seconds.
     decision_deadline_s: float = 0.25
     jpeg_quality: int = 85
-    # Model versions ("name/version") whose decisions this cart executes; any other version's decision
-    # is invalid (the supervisor falls back). Empty: any version the pool serves.
+    # Model versions whose decisions this cart executes, "name/version@digest" (the digest of the
+    # version's manifest, as every Decision names it); a decision from any other version or digest is
+    # refused (the supervisor falls back). Empty: any version a pinned server serves.
     accept_models: list[str] = field(default_factory=list)
     # SCHED_FIFO priority of every thread of the edge process (0: normal scheduling), below
     # can.realtime_priority: a thread that holds Python's interpreter lock while the OS runs another
@@ -216,12 +282,14 @@ class EdgeConfig:
     wall_detector: WallDetectorConfig = field(default_factory=WallDetectorConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    trust: TrustConfig = field(default_factory=TrustConfig)
 
     def validate(self) -> None:
         self.zenoh.validate()
         self.can.validate()
         self.recorder.validate()
         self.telemetry.validate()
+        self.trust.validate()
         require_positive(self, "step_hz", "decision_deadline_s")
         if not 0 <= self.process_realtime_priority < max(1, self.can.realtime_priority):
             raise ConfigError(
@@ -235,7 +303,5 @@ class EdgeConfig:
             )
         if not 1 <= self.jpeg_quality <= 100:
             raise ConfigError(f"jpeg_quality must be in 1..100, not {self.jpeg_quality}")
-        for ref in self.accept_models:
-            name, _, version = ref.partition("/")
-            if not name or not version or "/" in version:
-                raise ConfigError(f"accept_models entry {ref!r} must be name/version, e.g. 'bilivla/1.2'")
+        for entry in self.accept_models:
+            parse_accepted_model(entry)

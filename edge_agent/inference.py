@@ -3,45 +3,66 @@ back by the deadline, or a failure with its reason. Never a wait.
 
 Hot-path rules (DESIGN §3, NOTES): the querier uses congestion control DROP, express and real-time
 priority, so the request never blocks behind congested traffic; a query that matches no queryable
-finalises at once with zero replies, which is ``NO_SERVER`` immediately; the querier's timeout is the
-decision deadline, and anything arriving after the deadline on the edge's monotonic clock is late
-whatever Zenoh's timer says. A reply that does not echo the outstanding
-(cart, epoch, seq), that does not parse, or that is not schema-valid is discarded and counted, and the
-client keeps waiting for the right one until the deadline.
+finalises at once with zero replies; the querier's timeout is the decision deadline, and anything
+arriving after the deadline on the edge's monotonic clock is late whatever Zenoh's timer says.
+
+Every reply is judged by ``check_reply``, which does not care how it arrived: first the signature of a
+pinned model server over the reply's bytes (``services.signing``; a missing, unknown or bad one is
+``UNAUTHENTICATED``), then the echo of the outstanding (cart, epoch, seq) and of the sha256 of the very
+Observation sent, then the Decision's *status* (never its text): a signed failure for this request
+ends the wait at once (format failure, deadline exceeded, bad request or server error), and an OK
+decision must be schema-valid (a known action and target, a finite normalised box, the model named)
+and, when the cart pins versions, from an accepted version *and digest*. ``ReplyTally`` keeps the first
+valid decision and keeps reading until the query ends or the deadline: an identical second decision
+is counted and ignored; a different one makes the step ``CONFLICTING_REPLIES`` (the edge cannot know
+which to trust). Everything discarded is counted by reason.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import zenoh
-from google.protobuf.message import DecodeError
 
+from edge_agent.config import EdgeConfig, parse_accepted_model
 from protos import pb
 from services import keys
 from services.domain import Action, Box, FallbackReason, Target
+from services.signing import DecisionVerifier, observation_digest
 from services.wire import PB_TO_ACTION, PB_TO_TARGET, box_from_pb
 
-# Failures that a reply echoing the outstanding (epoch, seq) reports about that request itself.
-_FINAL_FOR_REQUEST = frozenset(
-    {
-        FallbackReason.FORMAT_FAILURE,
-        FallbackReason.SERVER_ERROR,
-        FallbackReason.DEADLINE_MISS,
-        FallbackReason.MALFORMED,
-        FallbackReason.UNACCEPTED_MODEL,
-    }
+log = logging.getLogger(__name__)
+
+# How a signed failure status for this very request ends the step.
+_STATUS_REASONS: dict[int, FallbackReason] = {
+    pb.DECISION_FORMAT_FAILURE: FallbackReason.FORMAT_FAILURE,
+    pb.DECISION_DEADLINE_EXCEEDED: FallbackReason.DEADLINE_MISS,
+    pb.DECISION_SERVER_ERROR: FallbackReason.SERVER_ERROR,
+    pb.DECISION_BAD_REQUEST: FallbackReason.SERVER_ERROR,
+}
+
+_STATUS_NAMES = frozenset(pb.DecisionStatus.values())
+
+# When a step fails with discarded replies, the most telling of them names the failure.
+_WORST_FIRST = (
+    FallbackReason.UNAUTHENTICATED,
+    FallbackReason.MALFORMED,
+    FallbackReason.WRONG_EPOCH,
+    FallbackReason.STALE,
+    FallbackReason.FORMAT_FAILURE,
+    FallbackReason.SERVER_ERROR,
+    FallbackReason.UNACCEPTED_MODEL,
 )
 
 
 @dataclass(frozen=True, slots=True)
 class ValidDecision:
-    """A schema-valid decision echoing the outstanding request."""
+    """A signed, schema-valid decision echoing the outstanding request."""
 
     epoch: int
     seq: int
@@ -49,6 +70,148 @@ class ValidDecision:
     box: Box
     action: Action
     message: pb.Decision  # the decision as received, for the recorder and telemetry
+    server_id: str = ""  # whose signature it carries ("" when verification is off and it had none)
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """What a reply must echo: the outstanding request and the sha256 of the Observation as sent."""
+
+    cart_id: str
+    epoch: int
+    seq: int
+    observation_sha256: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class DecisionTrust:
+    """What a reply must prove: a pinned server's signature, and (when any are listed) an accepted
+    model version with its digest (``"name/version"`` → digest)."""
+
+    verifier: DecisionVerifier
+    accept_models: dict[str, str] = field(default_factory=dict)
+
+    @classmethod
+    def from_config(cls, config: EdgeConfig) -> DecisionTrust:
+        """The cart config's ``trust`` section and ``accept_models``. Raises ``ConfigError``."""
+        verifier = DecisionVerifier(config.trust.pinned_keys(), verify=config.trust.verify_decisions)
+        return cls(verifier, dict(parse_accepted_model(entry) for entry in config.accept_models))
+
+
+@dataclass(frozen=True, slots=True)
+class Checked:
+    """One reply judged: a valid decision, or the reason it is not one. ``final``: the reply is a pinned
+    server's answer to this very request saying there is no decision, so waiting longer is pointless."""
+
+    decision: ValidDecision | None
+    reason: FallbackReason | None = None
+    detail: str = ""
+    final: bool = False
+
+
+def check_reply(payload: bytes, request: Request, trust: DecisionTrust) -> Checked:
+    """Judge one reply payload (a ``SignedDecision``) for ``request``: signature first, then ids, the
+    frame's digest, the status, the schema and the accepted models."""
+    opened = trust.verifier.open(payload)
+    if opened.decision is None:
+        assert opened.reason is not None
+        return Checked(None, opened.reason, opened.detail)
+    message = opened.decision
+    if message.cart_id != request.cart_id or message.epoch != request.epoch:
+        detail = f"reply for {message.cart_id}/{message.epoch}, expected {request.cart_id}/{request.epoch}"
+        return Checked(None, FallbackReason.WRONG_EPOCH, detail)
+    if message.seq != request.seq:
+        return Checked(None, FallbackReason.STALE, f"reply for seq {message.seq}, expected {request.seq}")
+    if message.observation_sha256 != request.observation_sha256:
+        return Checked(None, FallbackReason.UNAUTHENTICATED, "decision made for another frame than the one sent")
+    if message.status != pb.DECISION_OK:
+        failed = _STATUS_REASONS.get(message.status, FallbackReason.SERVER_ERROR)
+        status = pb.DecisionStatus.Name(message.status) if message.status in _STATUS_NAMES else str(message.status)
+        return Checked(None, failed, f"server {opened.server_id}: {status}: {message.error}", final=True)
+    valid, invalid, detail = validate_decision(message, trust.accept_models)
+    if invalid is not None:
+        return Checked(None, invalid, detail, final=True)
+    assert valid is not None
+    return Checked(ValidDecision(request.epoch, request.seq, valid[0], valid[1], valid[2], message, opened.server_id))
+
+
+def validate_decision(
+    message: pb.Decision, accept_models: dict[str, str]
+) -> tuple[tuple[Target, Box, Action] | None, FallbackReason | None, str]:
+    """The output schema of an OK decision, and the accepted models (empty: any)."""
+    action = PB_TO_ACTION.get(message.action)
+    target = PB_TO_TARGET.get(message.target)
+    box = box_from_pb(message.bbox)
+    if action is None or target is None or not message.HasField("bbox"):
+        return None, FallbackReason.MALFORMED, "decision lacks a known action, target or box"
+    if not all(math.isfinite(v) for v in (box.x, box.y, box.w, box.h)) or not box.is_valid():
+        return None, FallbackReason.MALFORMED, f"box {box} is not a normalised [x, y, w, h]"
+    if not message.model.name or not message.model.version:
+        return None, FallbackReason.MALFORMED, "decision does not name the model version that made it"
+    made_by = f"{message.model.name}/{message.model.version}"
+    if accept_models and accept_models.get(made_by) != message.model.digest:
+        detail = (
+            f"decision from {made_by}@{message.model.digest[:12]}; this cart accepts {', '.join(sorted(accept_models))}"
+        )
+        return None, FallbackReason.UNACCEPTED_MODEL, detail
+    return (target, box, action), None, ""
+
+
+def _same_decision(a: pb.Decision, b: pb.Decision) -> bool:
+    """Whether two decisions for one request say the same (timings and raw text may differ)."""
+    return (a.status, a.target, a.action, a.model.name, a.model.version, a.model.digest) == (
+        b.status,
+        b.target,
+        b.action,
+        b.model.name,
+        b.model.version,
+        b.model.digest,
+    ) and box_from_pb(a.bbox) == box_from_pb(b.bbox)
+
+
+@dataclass(slots=True)
+class ReplyTally:
+    """Every reply of one request: the first valid decision, duplicates, conflicts, discards."""
+
+    decision: ValidDecision | None = None
+    failure: FallbackReason | None = None  # a final reason (signed failure or conflict)
+    discarded: Counter[FallbackReason] = field(default_factory=Counter)
+    duplicates: int = 0
+    details: list[str] = field(default_factory=list)
+    replies: int = 0
+
+    @property
+    def finished(self) -> bool:
+        """Nothing later can change the outcome."""
+        return self.failure is not None
+
+    def add(self, checked: Checked) -> None:
+        self.replies += 1
+        if checked.decision is None:
+            assert checked.reason is not None
+            self.discarded[checked.reason] += 1
+            self.details.append(checked.detail)
+            if checked.final and self.decision is None and self.failure is None:
+                self.failure = checked.reason
+            return
+        if self.decision is None:
+            self.decision = checked.decision
+        elif _same_decision(self.decision.message, checked.decision.message):
+            self.duplicates += 1
+        else:
+            self.discarded[FallbackReason.CONFLICTING_REPLIES] += 1
+            self.details.append(
+                f"conflicting decisions for seq {checked.decision.seq}: "
+                f"{self.decision.action.value} from {self.decision.server_id or '?'}, "
+                f"{checked.decision.action.value} from {checked.decision.server_id or '?'}"
+            )
+            self.failure = FallbackReason.CONFLICTING_REPLIES
+
+    def failure_reason(self, fallback: FallbackReason) -> FallbackReason:
+        """Why the step failed: a final reason, else the most telling discard, else ``fallback``."""
+        if self.failure is not None:
+            return self.failure
+        return next((r for r in _WORST_FIRST if self.discarded[r]), fallback)
 
 
 @dataclass(slots=True)
@@ -59,10 +222,12 @@ class InferenceResult:
     discarded: Counter[FallbackReason] = field(default_factory=Counter)
     detail: str = ""
     started_mono: float = 0.0  # when the request went out, edge monotonic clock
+    duplicates: int = 0  # identical second decisions, counted and ignored
 
 
 class ServerLiveness:
-    """Which model servers are alive, from their liveliness tokens (``bilivla/alive/server/*``)."""
+    """Which model servers are alive, from their liveliness tokens (``bilivla/alive/server/*``);
+    every change is logged, so the edge's log says when a server was lost."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self._alive: set[str] = set()
@@ -76,6 +241,11 @@ class ServerLiveness:
                 self._alive.add(server)
             else:
                 self._alive.discard(server)
+            alive = sorted(self._alive)
+        if sample.kind == zenoh.SampleKind.PUT:
+            log.info("model server %s is alive (alive: %s)", server, ", ".join(alive))
+        else:
+            log.warning("model server %s is gone (alive: %s)", server, ", ".join(alive) or "none")
 
     @property
     def alive(self) -> frozenset[str]:
@@ -86,63 +256,22 @@ class ServerLiveness:
         self._subscriber.undeclare()
 
 
-def validate_decision(
-    message: pb.Decision, cart_id: str, epoch: int, seq: int, accepted: frozenset[str] = frozenset()
-) -> tuple[ValidDecision | None, FallbackReason | None, str]:
-    """Check a decoded Decision against the outstanding request and the output schema, and, when
-    ``accepted`` is not empty, that the model version ("name/version") that made it is one of those."""
-    if message.cart_id != cart_id or message.epoch != epoch:
-        return (
-            None,
-            FallbackReason.WRONG_EPOCH,
-            f"reply for {message.cart_id}/{message.epoch}, expected {cart_id}/{epoch}",
-        )
-    if message.seq != seq:
-        return None, FallbackReason.STALE, f"reply for seq {message.seq}, expected {seq}"
-    if message.status == pb.DECISION_FORMAT_FAILURE:
-        return None, FallbackReason.FORMAT_FAILURE, message.error or "model output did not parse"
-    if message.status == pb.DECISION_DEADLINE_EXCEEDED:
-        return None, FallbackReason.DEADLINE_MISS, "server dropped the request: deadline passed"
-    if message.status != pb.DECISION_OK:
-        return None, FallbackReason.SERVER_ERROR, message.error or f"server status {message.status}"
-    action = PB_TO_ACTION.get(message.action)
-    target = PB_TO_TARGET.get(message.target)
-    box = box_from_pb(message.bbox)
-    if action is None or target is None or not message.HasField("bbox"):
-        return None, FallbackReason.MALFORMED, "decision lacks a known action, target or box"
-    if not all(math.isfinite(v) for v in (box.x, box.y, box.w, box.h)) or not box.is_valid():
-        return None, FallbackReason.MALFORMED, f"box {box} is not a normalised [x, y, w, h]"
-    if not message.model.name or not message.model.version:
-        return None, FallbackReason.MALFORMED, "decision does not name the model version that made it"
-    made_by = f"{message.model.name}/{message.model.version}"
-    if accepted and made_by not in accepted:
-        return (
-            None,
-            FallbackReason.UNACCEPTED_MODEL,
-            f"decision from {made_by}; this cart accepts {', '.join(sorted(accepted))}",
-        )
-    return ValidDecision(epoch, seq, target, box, action, message), None, ""
-
-
 class InferenceClient:
     """Sends Observations to the pool and returns the first valid Decision by the deadline."""
 
     def __init__(
-        self,
-        session: zenoh.Session,
-        pool: str,
-        cart_id: str,
-        deadline_s: float,
-        accept_models: Iterable[str] = (),
+        self, session: zenoh.Session, pool: str, cart_id: str, deadline_s: float, trust: DecisionTrust
     ) -> None:
         self.cart_id = cart_id
         self.deadline_s = deadline_s
-        self.accept_models = frozenset(accept_models)
+        self.trust = trust
         self.liveness = ServerLiveness(session)
+        self._session = session
+        self._key = keys.infer(pool)
         # The query's timeout is the decision deadline: at it Zenoh ends the query with a timeout
         # reply (measured here: 1.5–2 ms late), which is the deadline miss.
         self._querier = session.declare_querier(
-            keys.infer(pool),
+            self._key,
             target=zenoh.QueryTarget.BEST_MATCHING,
             # Every reply as it arrives: consolidation would hold replies back until the query ends
             # and merge duplicates, hiding exactly what the client must see and count.
@@ -163,74 +292,50 @@ class InferenceClient:
                 None, FallbackReason.NO_SERVER, 0.0, detail="no model server is alive", started_mono=start
             )
         observation.deadline_s = self.deadline_s
+        payload = observation.SerializeToString()
         # A FIFO channel read in this thread: measured here, about twice as fast as a Python
         # callback handing replies to a queue (0.27 vs 0.47 ms p50 for a 37 kB frame via a router).
-        replies = self._querier.get(payload=observation.SerializeToString())
-        discarded: Counter[FallbackReason] = Counter()
-        details: list[str] = []
-        count = 0
+        replies = self._querier.get(payload=payload)
+        # Hashed while the request is on its way: the replies must name exactly this frame.
+        request = Request(self.cart_id, observation.epoch, observation.seq, observation_digest(payload))
+        tally = ReplyTally()
+        finalised = self._read(replies, request, tally, deadline)
+        latency = time.monotonic() - start
+        if tally.decision is not None and tally.failure is None:
+            return InferenceResult(tally.decision, None, latency, tally.discarded, "", start, tally.duplicates)
+        if tally.replies == 0 and finalised:
+            tally.details.append("no queryable matched the pool")
+            reason = FallbackReason.NO_SERVER
+        else:
+            reason = tally.failure_reason(FallbackReason.DEADLINE_MISS)
+        if not tally.details:
+            tally.details.append(f"no valid reply within {self.deadline_s * 1000:.0f} ms")
+        detail = "; ".join(d for d in tally.details[-3:] if d)
+        return InferenceResult(None, reason, latency, tally.discarded, detail, start, tally.duplicates)
+
+    def _read(self, replies: zenoh.Handler[zenoh.Reply], request: Request, tally: ReplyTally, deadline: float) -> bool:
+        """Feed ``tally`` until the query ends (True), the deadline passes or the outcome is final (False)."""
         while True:
             try:
                 reply = replies.recv()
             except zenoh.ZError:  # the query finalised: every matching queryable has answered
-                if count == 0:
-                    details.append("no queryable matched the pool")
-                    return self._failed(FallbackReason.NO_SERVER, start, discarded, details)
-                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
-            count += 1
+                return True
             if time.monotonic() > deadline:
-                # Zenoh's timer fires a little after ours: whatever arrives past the deadline is late.
+                # Zenoh's timer fires a little after ours: whatever arrives past the deadline is late,
+                # and its own timeout error reply always arrives past it.
                 if reply.ok is not None:
-                    discarded[FallbackReason.DEADLINE_MISS] += 1
-                    details.append("reply arrived after the deadline")
-                return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
+                    tally.discarded[FallbackReason.DEADLINE_MISS] += 1
+                    tally.details.append("reply arrived after the deadline")
+                return False
             if reply.ok is None:
-                err = reply.err
-                text = err.payload.to_string() if err is not None else "error reply"
-                if "timeout" in text.lower():
-                    return self._failed(FallbackReason.DEADLINE_MISS, start, discarded, details)
-                discarded[FallbackReason.SERVER_ERROR] += 1
-                details.append(text)
+                # An error reply is no signed Decision: counted, never trusted to end the wait.
+                tally.replies += 1
+                tally.discarded[FallbackReason.SERVER_ERROR] += 1
+                tally.details.append("an error reply (not a signed decision)")
                 continue
-            try:
-                message = pb.Decision.FromString(reply.ok.payload.to_bytes())
-            except DecodeError:
-                discarded[FallbackReason.MALFORMED] += 1
-                details.append("reply is not a Decision")
-                continue
-            valid, invalid, detail = validate_decision(
-                message, self.cart_id, observation.epoch, observation.seq, self.accept_models
-            )
-            if valid is not None:
-                return InferenceResult(valid, None, time.monotonic() - start, discarded, started_mono=start)
-            assert invalid is not None
-            discarded[invalid] += 1
-            details.append(detail)
-            if invalid in _FINAL_FOR_REQUEST:
-                # The server answered this very request and said it has no decision: do not wait.
-                return self._failed(invalid, start, discarded, details)
-
-    @staticmethod
-    def _failed(
-        reason: FallbackReason, start: float, discarded: Counter[FallbackReason], details: list[str]
-    ) -> InferenceResult:
-        # A bogus reply is the more telling cause than the deadline it made us miss.
-        worst = next(
-            (
-                r
-                for r in (
-                    FallbackReason.MALFORMED,
-                    FallbackReason.WRONG_EPOCH,
-                    FallbackReason.STALE,
-                    FallbackReason.FORMAT_FAILURE,
-                    FallbackReason.SERVER_ERROR,
-                    FallbackReason.UNACCEPTED_MODEL,
-                )
-                if discarded[r]
-            ),
-            reason,
-        )
-        return InferenceResult(None, worst, time.monotonic() - start, discarded, "; ".join(details[-3:]), start)
+            tally.add(check_reply(reply.ok.payload.to_bytes(), request, self.trust))
+            if tally.finished:
+                return False
 
     def close(self) -> None:
         self._querier.undeclare()

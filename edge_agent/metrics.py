@@ -44,8 +44,19 @@ class EdgeMetrics:
         )
         self.discarded_replies = Counter(
             "bilivla_edge_discarded_replies_total",
-            "Replies discarded because they did not echo the outstanding request or were invalid.",
+            "Replies discarded, by reason: unsigned or not signed by a pinned server (unauthenticated), not "
+            "for the outstanding request or frame, invalid, a second different decision (conflicting_replies).",
             ["reason"],
+            registry=registry,
+        )
+        self.duplicate_replies = Counter(
+            "bilivla_edge_duplicate_replies_total",
+            "Second replies identical to the decision already held for the request (counted and ignored).",
+            registry=registry,
+        )
+        self.decision_verification = Gauge(
+            "bilivla_edge_decision_verification",
+            "1 when every decision must carry a pinned server's signature, 0 when verification is off (development).",
             registry=registry,
         )
         self.clamped = Counter(

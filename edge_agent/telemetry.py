@@ -125,6 +125,8 @@ class MetricsSubscriber:
             m.decision_latency.observe(result.latency_s)
             for reason, count in result.discarded.items():
                 m.discarded_replies.labels(reason=reason.value).inc(count)
+            if result.duplicates:
+                m.duplicate_replies.inc(result.duplicates)
         if record.frame is not None:
             m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))
 

@@ -261,6 +261,7 @@ def run_closed_loop(
     began = time.monotonic()
     from services.config import ZenohConfig
     from services.processes import ProcessGroup, free_port, wait_port
+    from services.signing import throwaway_keys
     from services.zenoh_session import open_session
 
     with ProcessGroup(out / "logs") as procs:
@@ -271,7 +272,12 @@ def run_closed_loop(
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         try:
             server_id = f"eval-server-{uuid.uuid4().hex[:6]}"
-            serve = ["serve", "--connect", endpoint, "--server-id", server_id, "--backend", backend, *backend_args]
+            # The product path with throwaway keys: the server signs every decision, each edge verifies.
+            server_keys = throwaway_keys(out / "keys", [server_id])
+            plan.edge_overrides["trust.server_keys_file"] = str(server_keys)
+            signing_key = f"signing_key={out / 'keys' / f'server-{server_id}-decision-key.pem'}"
+            serve = ["serve", "--connect", endpoint, "--server-id", server_id, "--backend", backend]
+            serve += ["--set", signing_key, *backend_args]
             server = procs.start("server", serve)
             _wait_server(session, server_id, server, server_timeout_s, out / "logs" / "server.log")
             result.stack_startup_s = time.monotonic() - began

@@ -39,6 +39,10 @@ class ServerConfig:
     # Largest frame accepted, pixels as the JPEG's header declares them (read before any decoding, so a
     # decompression bomb costs microseconds): 4096×4096.
     max_frame_pixels: int = 4096 * 4096
+    # Ed25519 key that signs every Decision (PEM from `bilivla certs init DIR`: DIR/server-<id>-decision-key.pem;
+    # carts pin its public key). Empty: decisions go out unsigned (development only), which every cart
+    # that verifies refuses; the server says so at start.
+    signing_key: str = ""
     # HTTP API and /metrics port; 0 turns HTTP off.
     http_port: int = 0
     # Loopback by default. Beyond loopback the server refuses to start without TLS (the two files below)

@@ -33,6 +33,7 @@ from model_server.registry import Registry
 from model_server.shared_base import BasePool
 from model_server.zenoh_frontend import ZenohFrontend
 from services.http_bind import require_safe_bind, tls_options
+from services.signing import DecisionSigner, load_private_key
 from services.zenoh_session import open_session
 
 log = logging.getLogger(__name__)
@@ -64,6 +65,9 @@ class ModelServer:
             config.max_queue,
             config.cohort_wait_s,
             frame_limits=config.frame_limits(),
+        )
+        self.signer = DecisionSigner(
+            config.server_id, load_private_key(config.signing_key) if config.signing_key else None
         )
         self.host = ModelHost(
             self.engine,
@@ -117,7 +121,9 @@ class ModelServer:
             self._session = open_session(self.config.zenoh)
             self._carts = self.host.carts = MovingCarts(self._session, self.config.cart_state_stale_s)
             self._admin = AdminFrontend(self._session, self.host, self.config.server_id)
-            self._frontend = ZenohFrontend(self._session, self.engine, self.config.pool, self.config.server_id)
+            self._frontend = ZenohFrontend(
+                self._session, self.engine, self.config.pool, self.config.server_id, self.signer
+            )
         except BaseException:
             self.close()
             raise
@@ -132,6 +138,12 @@ class ModelServer:
             model.version,
             model.digest[:12],
         )
+        if not self.signer.signs:
+            log.warning(
+                "UNSIGNED DECISIONS: server %s has no signing_key, so every cart that verifies decisions "
+                "refuses its answers (issue a key with `bilivla certs init` and set signing_key)",
+                self.config.server_id,
+            )
 
     def close(self) -> None:
         if self._frontend is not None:

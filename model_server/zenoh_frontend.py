@@ -1,8 +1,12 @@
 """The Zenoh front end: the ``bilivla/infer/<pool>`` queryable and the server's liveliness token.
 
 Each query's payload is an Observation; a payload that does not parse is answered with an error
-reply at once (the edge counts it as malformed). Valid ones go to the engine, whose single reply
-finalises the query.
+reply at once (the edge counts it as a server error and keeps waiting for a signed answer). Valid
+ones go to the engine, which checks the frame before it queues it (``model_server.frame_check``) and
+answers exactly once; that reply finalises the query. Every reply is a ``SignedDecision``
+(``services.signing``): the Decision names the sha256 of the Observation payload it answers and is
+signed with the server's key, so an edge can tell this server's answer to this very frame from
+anything else on the network.
 """
 
 from __future__ import annotations
@@ -16,13 +20,17 @@ from google.protobuf.message import DecodeError
 from model_server.engine import Engine, Outcome
 from protos import pb
 from services import keys
+from services.signing import DecisionSigner, observation_digest
 
 log = logging.getLogger(__name__)
 
 
 class ZenohFrontend:
-    def __init__(self, session: zenoh.Session, engine: Engine, pool: str, server_id: str) -> None:
+    def __init__(
+        self, session: zenoh.Session, engine: Engine, pool: str, server_id: str, signer: DecisionSigner
+    ) -> None:
         self.engine = engine
+        self.signer = signer
         # Queries are read from Zenoh's FIFO channel by our own thread rather than taken in a Python
         # callback on Zenoh's runtime thread: measured here, the channel hand-off is about twice as fast.
         self._queryable = session.declare_queryable(keys.infer(pool), complete=True)
@@ -44,20 +52,22 @@ class ZenohFrontend:
                 log.exception("could not take a query")
 
     def _on_query(self, query: zenoh.Query) -> None:
-        payload = query.payload
+        payload = query.payload.to_bytes() if query.payload is not None else b""
         try:
-            observation = pb.Observation.FromString(payload.to_bytes() if payload is not None else b"")
+            observation = pb.Observation.FromString(payload)
         except DecodeError:
             query.reply_err(b"payload is not a bilivla.v1.Observation")
             query.drop()
             self.engine.metrics.requests.labels(outcome=Outcome.BAD_REQUEST.value).inc()
             return
         key = query.key_expr
+        digest = observation_digest(payload)
 
         def reply(decision: pb.Decision) -> None:
+            decision.observation_sha256 = digest
             try:
                 # A reply inherits the query's priority and congestion control (DROP, set by the edge).
-                query.reply(key, decision.SerializeToString(), express=True)
+                query.reply(key, self.signer.seal(decision), express=True)
             finally:
                 query.drop()
 

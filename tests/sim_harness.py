@@ -27,6 +27,7 @@ from services.zenoh_session import client_config, open_session
 from sim.camera import SimCamera
 from sim.drives import SimulatedCart
 from sim.phantom import Phantom
+from tests.trust import SCRIPTED, pinned, seal
 from tests.waiting import edge_priority
 
 
@@ -41,7 +42,11 @@ class Recorder:
 
 
 class SimEdge:
-    def __init__(self, router_port: int, seed: int = 3, **overrides: Any) -> None:
+    """``servers``: the server ids whose decisions (signed with ``tests.trust.SERVER_KEY``) it executes."""
+
+    def __init__(
+        self, router_port: int, seed: int = 3, servers: tuple[str, ...] = (SCRIPTED,), **overrides: Any
+    ) -> None:
         self.cart_id = f"cart-{uuid.uuid4().hex[:6]}"
         settings: dict[str, Any] = {
             "cart_id": self.cart_id,
@@ -57,6 +62,8 @@ class SimEdge:
             # The phantom renders in 25-45 ms on one loaded core and shares it with the drives, the
             # router and the test runner: a 200 ms frame-age limit latched "camera stale" in CI.
             "camera.max_frame_age_s": 0.5,
+            # Decisions signed by the scripted server's test key (tests.trust), as on a real cart.
+            "trust.server_keys": pinned(servers),
         }
         settings.update(overrides)
         self.config = load(None, EdgeConfig, settings)
@@ -139,34 +146,40 @@ def bends_changed(cart: Any, since: float) -> list[tuple[int, int]]:
 
 
 class ScriptedServer:
-    """A real queryable on the pool answering from a script: (delay_s, payload or None) per query."""
+    """A real queryable on the pool answering from a script: (delay_s, reply or None) per query. A
+    Decision is sent as a model server sends it (signed with ``tests.trust.SERVER_KEY`` as server
+    ``scripted``, naming the query's Observation); bytes are sent as they are."""
 
     def __init__(
         self,
         session: zenoh.Session,
-        script: Callable[[pb.Observation, int], list[tuple[float, bytes | None]]],
-        server_id: str = "scripted",
+        script: Callable[[pb.Observation, int], list[tuple[float, pb.Decision | bytes | None]]],
+        server_id: str = SCRIPTED,
     ) -> None:
         import threading
 
         self._threading = threading
         self.script = script
+        self.server_id = server_id
         self.count = 0
         self._queryable = session.declare_queryable(keys.infer("default"), self._on_query, complete=True)
         self._token = session.liveliness().declare_token(keys.alive_server(server_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
-        obs = pb.Observation.FromString(query.payload.to_bytes() if query.payload is not None else b"")
+        raw = query.payload.to_bytes() if query.payload is not None else b""
+        obs = pb.Observation.FromString(raw)
         self.count += 1
         n = self.count
         key = query.key_expr
 
         def answer() -> None:
             try:
-                for delay, payload in self.script(obs, n):
+                for delay, reply in self.script(obs, n):
                     time.sleep(delay)
-                    if payload is not None:  # None: only hold the query open that long
-                        query.reply(key, payload)
+                    if isinstance(reply, pb.Decision):
+                        query.reply(key, seal(reply, raw, self.server_id))
+                    elif reply is not None:  # None: only hold the query open that long
+                        query.reply(key, reply)
             finally:
                 query.drop()
 

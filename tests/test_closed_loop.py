@@ -15,6 +15,7 @@ import pytest
 from protos import pb
 from services.processes import ProcessGroup
 from tests.sim_harness import ScriptedServer, SimEdge, bends_changed, decision, roller_targets
+from tests.trust import signing_args
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
 
@@ -24,7 +25,7 @@ DEADLINE = 0.15
 
 @pytest.fixture
 def edge(router_port: int):  # type: ignore[no-untyped-def]
-    harness = SimEdge(router_port)
+    harness = SimEdge(router_port, servers=("scripted", "gpu-a", "gpu-b"))
     try:
         yield harness
     finally:
@@ -34,7 +35,7 @@ def edge(router_port: int):  # type: ignore[no-untyped-def]
 def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: SimEdge, tmp_path) -> None:  # type: ignore[no-untyped-def]
     endpoint = f"tcp/127.0.0.1:{router_port}"
     with ProcessGroup(tmp_path) as procs:
-        procs.start("server", ["serve", "--connect", endpoint, "--server-id", "gpu-a"])
+        procs.start("server", ["serve", "--connect", endpoint, "--server-id", "gpu-a", *signing_args()])
         edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 30, "the server")
         edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
         edge.wait(
@@ -72,7 +73,7 @@ def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: S
         assert registry.get_sample_value("bilivla_edge_mode") == 4  # fault, per the gauge's help text
 
         # The server comes back: still nothing moves until an operator resets and enables.
-        procs.start("server2", ["serve", "--connect", endpoint, "--server-id", "gpu-b"])
+        procs.start("server2", ["serve", "--connect", endpoint, "--server-id", "gpu-b", *signing_args()])
         edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 30, "the new server")
         time.sleep(1.0)
         assert edge.mode == "fault"
@@ -90,11 +91,11 @@ def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: S
 
 
 BAD_REPLIES = {
-    "late": lambda obs, n: [(DEADLINE + 0.1, decision(obs).SerializeToString())],
-    "duplicate-stale": lambda obs, n: [(0.0, decision(obs, seq=obs.seq - 1 if obs.seq else 1).SerializeToString())] * 2,
-    "wrong-epoch": lambda obs, n: [(0.0, decision(obs, epoch=obs.epoch + 1).SerializeToString())],
+    "late": lambda obs, n: [(DEADLINE + 0.1, decision(obs))],
+    "duplicate-stale": lambda obs, n: [(0.0, decision(obs, seq=obs.seq - 1 if obs.seq else 1))] * 2,
+    "wrong-epoch": lambda obs, n: [(0.0, decision(obs, epoch=obs.epoch + 1))],
     "random-bytes": lambda obs, n: [(0.0, os.urandom(32 + n))],
-    "malformed": lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_UNSPECIFIED).SerializeToString())],
+    "malformed": lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_UNSPECIFIED))],
 }
 
 
@@ -121,7 +122,7 @@ def test_bad_replies_never_move_except_by_fallback(router_port: int, edge: SimEd
 def test_wall_contact_backs_off_within_a_frame_with_a_slow_server(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
     # A deliberately slow server that always says "forward, centred": the tip is driven into the
     # papilla / wall until the local detector sees contact.
-    server = ScriptedServer(zsession(), lambda obs, n: [(0.1, decision(obs).SerializeToString())])
+    server = ScriptedServer(zsession(), lambda obs, n: [(0.1, decision(obs))])
     try:
         edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
         edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)
@@ -153,7 +154,7 @@ def test_wall_contact_backs_off_within_a_frame_with_a_slow_server(router_port: i
 
 def _steady_server(zsession):  # type: ignore[no-untyped-def]
     """Always a valid, harmless decision: stop."""
-    return ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_STOP).SerializeToString())])
+    return ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_STOP))])
 
 
 def test_camera_lost_mid_run_holds_and_latches(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
@@ -192,9 +193,7 @@ def test_drive_emcy_quick_stops_and_latches(router_port: int, edge: SimEdge, zse
 def test_after_estop_and_reset_enable_moves_the_cart_again(router_port: int, edge: SimEdge, zsession) -> None:  # type: ignore[no-untyped-def]
     """Estop quick-stops the drives; reset and enable must bring them back to OPERATION ENABLED (not
     latch "the drives are not enabled" on the first move)."""
-    server = ScriptedServer(
-        zsession(), lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_FORWARD).SerializeToString())]
-    )
+    server = ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=pb.ACTION_FORWARD))])
     try:
         edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the server")
         edge.start_stage(pb.STAGE_ENTRY_NAVIGATION)

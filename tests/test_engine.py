@@ -7,6 +7,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,8 @@ from model_server.zenoh_frontend import ZenohFrontend
 from protos import pb
 from services.codec import encode_jpeg
 from services.domain import Action, Box, FallbackReason, Target
+from services.signing import DecisionSigner, new_private_key
+from tests.trust import server_key_file, trust_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -157,8 +160,9 @@ def test_format_failure_and_bad_jpeg_are_explicit() -> None:
 def test_over_zenoh_end_to_end(zsession) -> None:  # type: ignore[no-untyped-def]
     registry = CollectorRegistry()
     engine = _engine(ScriptedBackend(), registry)
-    frontend = ZenohFrontend(zsession(), engine, "default", "gpu-1")
-    client = InferenceClient(zsession(), "default", "cart-1", 0.2)
+    key = new_private_key()
+    frontend = ZenohFrontend(zsession(), engine, "default", "gpu-1", DecisionSigner("gpu-1", key))
+    client = InferenceClient(zsession(), "default", "cart-1", 0.2, trust_for([("gpu-1", key)]))
     end = time.monotonic() + 5
     while not client.liveness.alive and time.monotonic() < end:
         time.sleep(0.01)
@@ -178,7 +182,7 @@ def test_over_zenoh_end_to_end(zsession) -> None:  # type: ignore[no-untyped-def
     engine.stop()
 
 
-def test_server_exports_metrics_over_http(zsession, router_port: int) -> None:  # type: ignore[no-untyped-def]
+def test_server_exports_metrics_over_http(zsession, router_port: int, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     import httpx
 
     from model_server.config import ServerConfig
@@ -187,10 +191,14 @@ def test_server_exports_metrics_over_http(zsession, router_port: int) -> None:  
     from services.zenoh_session import client_config
 
     port = free_port()
-    server = ModelServer(ServerConfig(server_id="gpu-m", http_port=port, zenoh=client_config(router_port)))
+    key_file, key = server_key_file(tmp_path, "gpu-m")
+    config = ServerConfig(
+        server_id="gpu-m", http_port=port, zenoh=client_config(router_port), signing_key=str(key_file)
+    )
+    server = ModelServer(config)
     server.start()
     try:
-        client = InferenceClient(zsession(), "default", "cart-1", 0.5)
+        client = InferenceClient(zsession(), "default", "cart-1", 0.5, trust_for([("gpu-m", key)]))
         end = time.monotonic() + 5
         while not client.liveness.alive and time.monotonic() < end:
             time.sleep(0.01)

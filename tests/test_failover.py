@@ -23,6 +23,7 @@ from services import keys
 from services.cart import joints_to_counts
 from services.processes import ProcessGroup
 from tests.sim_harness import SimEdge
+from tests.trust import signing_args
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(150)]
 
@@ -65,7 +66,7 @@ class ExecutedLog:
 def edge(router_port: int) -> Iterator[SimEdge]:
     # 5 Hz as in the harness; the deadline just short of a step, so that a miss is the kill's, not the
     # load's (two servers, the router, the edge and the test share two cores in CI).
-    harness = SimEdge(router_port, decision_deadline_s=0.18)
+    harness = SimEdge(router_port, servers=SERVERS, decision_deadline_s=0.18)
     try:
         yield harness
     finally:
@@ -85,7 +86,9 @@ def test_killing_a_server_mid_run_moves_the_pool_to_the_other(
     try:
         with ProcessGroup(tmp_path) as procs:
             for server_id in SERVERS:
-                procs.start(server_id, ["serve", "--connect", endpoint, "--server-id", server_id, *hold])
+                procs.start(
+                    server_id, ["serve", "--connect", endpoint, "--server-id", server_id, *hold, *signing_args()]
+                )
             assert edge.agent._client is not None
             client = edge.agent._client
             edge.wait(lambda: client.liveness.alive >= set(SERVERS), 60, "both servers' liveliness")

@@ -1,8 +1,12 @@
-"""The inference client against real Zenoh queryables on loopback that misbehave on purpose."""
+"""The inference client against real Zenoh queryables on loopback that misbehave on purpose.
+
+The scripted server signs what it sends like a model server (``tests.trust``); the attacks on that
+signature are in tests/test_trust_boundary.py."""
 
 from __future__ import annotations
 
 import os
+import random
 import threading
 import time
 from collections.abc import Callable
@@ -15,6 +19,7 @@ from protos import pb
 from services import keys
 from services.domain import Action, FallbackReason
 from tests.sim_harness import decision
+from tests.trust import seal, trust_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -25,28 +30,35 @@ def _good(obs: pb.Observation, **changes: object) -> pb.Decision:
     return decision(obs, **changes)  # type: ignore[arg-type]
 
 
+Reply = pb.Decision | bytes
+
+
 class FakeServer:
-    """A real queryable on the pool whose replies are scripted per test; declares server liveliness."""
+    """A real queryable on the pool whose replies are scripted per test (a Decision is signed and names
+    the query's Observation, bytes go as they are); declares server liveliness."""
 
     def __init__(
         self,
         session: zenoh.Session,
-        script: Callable[[pb.Observation], list[bytes | tuple[float, bytes]]],
-        server_id: str = "fake",
+        script: Callable[[pb.Observation], list[Reply | tuple[float, Reply]]],
+        server_id: str = "scripted",
     ) -> None:
         self.script = script
+        self.queries = 0
         self._queryable = session.declare_queryable(keys.infer("default"), self._on_query, complete=True)
         self._token = session.liveliness().declare_token(keys.alive_server(server_id))
 
     def _on_query(self, query: zenoh.Query) -> None:
-        obs = pb.Observation.FromString(query.payload.to_bytes())
+        raw = query.payload.to_bytes()
+        obs = pb.Observation.FromString(raw)
         key = query.key_expr
+        self.queries += 1
 
         def answer() -> None:
             for item in self.script(obs):
-                delay, payload = item if isinstance(item, tuple) else (0.0, item)
+                delay, reply = item if isinstance(item, tuple) else (0.0, item)
                 time.sleep(delay)
-                query.reply(key, payload)
+                query.reply(key, seal(reply, raw) if isinstance(reply, pb.Decision) else reply)
             query.drop()
 
         threading.Thread(target=answer, daemon=True).start()
@@ -57,8 +69,7 @@ class FakeServer:
 
 
 def _client(session: zenoh.Session) -> InferenceClient:
-    client = InferenceClient(session, "default", "cart-1", DEADLINE)
-    return client
+    return InferenceClient(session, "default", "cart-1", DEADLINE, trust_for())
 
 
 def _wait_alive(client: InferenceClient) -> None:
@@ -82,7 +93,7 @@ def test_no_server_fails_at_once(zsession) -> None:  # type: ignore[no-untyped-d
 
 
 def test_valid_reply(zsession) -> None:  # type: ignore[no-untyped-def]
-    server = FakeServer(zsession(), lambda obs: [_good(obs).SerializeToString()])
+    server = FakeServer(zsession(), lambda obs: [_good(obs)])
     client = _client(zsession())
     _wait_alive(client)
     result = client.request(_obs())
@@ -97,23 +108,27 @@ def test_valid_reply(zsession) -> None:  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize(
     ("script", "reason"),
     [
-        (lambda obs: [(0.4, _good(obs).SerializeToString())], FallbackReason.DEADLINE_MISS),  # late
-        (lambda obs: [_good(obs, epoch=obs.epoch - 1).SerializeToString()], FallbackReason.WRONG_EPOCH),
-        (lambda obs: [_good(obs, seq=obs.seq - 1).SerializeToString()], FallbackReason.STALE),
-        (lambda obs: [_good(obs, cart_id="cart-9").SerializeToString()], FallbackReason.WRONG_EPOCH),
-        (lambda obs: [os.urandom(64)], FallbackReason.MALFORMED),
+        (lambda obs: [(0.4, _good(obs))], FallbackReason.DEADLINE_MISS),  # late
+        (lambda obs: [_good(obs, epoch=obs.epoch - 1)], FallbackReason.WRONG_EPOCH),
+        (lambda obs: [_good(obs, seq=obs.seq - 1)], FallbackReason.STALE),
+        (lambda obs: [_good(obs, cart_id="cart-9")], FallbackReason.WRONG_EPOCH),
+        (lambda obs: [random.Random(3).randbytes(64)], FallbackReason.MALFORMED),  # seeded: never parses
         (lambda obs: [b"\xff" * 10], FallbackReason.MALFORMED),
-        (lambda obs: [_good(obs, action=pb.ACTION_UNSPECIFIED).SerializeToString()], FallbackReason.MALFORMED),
+        (lambda obs: [_good(obs, action=pb.ACTION_UNSPECIFIED)], FallbackReason.MALFORMED),
         (
-            lambda obs: [_good(obs, bbox=pb.BoundingBox(x=0.9, y=0.1, w=0.5, h=0.2)).SerializeToString()],
+            lambda obs: [_good(obs, bbox=pb.BoundingBox(x=0.9, y=0.1, w=0.5, h=0.2))],
             FallbackReason.MALFORMED,
         ),
-        (lambda obs: [_good(obs, model=pb.ModelRef()).SerializeToString()], FallbackReason.MALFORMED),
+        (lambda obs: [_good(obs, model=pb.ModelRef())], FallbackReason.MALFORMED),
         (
-            lambda obs: [_good(obs, status=pb.DECISION_FORMAT_FAILURE).SerializeToString()],
+            lambda obs: [_good(obs, status=pb.DECISION_FORMAT_FAILURE)],
             FallbackReason.FORMAT_FAILURE,
         ),
-        (lambda obs: [_good(obs, status=pb.DECISION_SERVER_ERROR).SerializeToString()], FallbackReason.SERVER_ERROR),
+        (lambda obs: [_good(obs, status=pb.DECISION_SERVER_ERROR)], FallbackReason.SERVER_ERROR),
+        (lambda obs: [_good(obs, status=pb.DECISION_BAD_REQUEST)], FallbackReason.SERVER_ERROR),
+        (lambda obs: [_good(obs, status=pb.DECISION_DEADLINE_EXCEEDED)], FallbackReason.DEADLINE_MISS),
+        # A status this edge does not know (a newer server's) is never taken for OK.
+        (lambda obs: [_good(obs, status=42)], FallbackReason.SERVER_ERROR),
     ],
     ids=[
         "late",
@@ -127,6 +142,9 @@ def test_valid_reply(zsession) -> None:  # type: ignore[no-untyped-def]
         "no-model",
         "format-failure",
         "server-error",
+        "bad-request",
+        "deadline-exceeded",
+        "unknown-status",
     ],
 )
 def test_bad_replies_are_failures(zsession, script, reason: FallbackReason) -> None:  # type: ignore[no-untyped-def]
@@ -144,13 +162,8 @@ def test_bad_replies_are_failures(zsession, script, reason: FallbackReason) -> N
 
 
 def test_wrong_then_right_reply_is_accepted_and_counted(zsession) -> None:  # type: ignore[no-untyped-def]
-    def script(obs: pb.Observation) -> list[bytes | tuple[float, bytes]]:
-        return [
-            _good(obs, epoch=obs.epoch + 7).SerializeToString(),
-            os.urandom(20),
-            _good(obs, action=pb.ACTION_LEFT).SerializeToString(),
-            _good(obs, action=pb.ACTION_RIGHT).SerializeToString(),
-        ]  # a duplicate: never seen
+    def script(obs: pb.Observation) -> list[Reply | tuple[float, Reply]]:
+        return [_good(obs, epoch=obs.epoch + 7), os.urandom(20), _good(obs, action=pb.ACTION_LEFT)]
 
     server = FakeServer(zsession(), script)
     client = _client(zsession())
@@ -163,9 +176,37 @@ def test_wrong_then_right_reply_is_accepted_and_counted(zsession) -> None:  # ty
     server.close()
 
 
+def test_an_error_reply_is_counted_and_never_ends_the_wait_whatever_it_says(zsession) -> None:  # type: ignore[no-untyped-def]
+    """Classification by the Decision's status, never by text: an error reply saying "Timeout" before the
+    deadline is no deadline miss, and the signed answer after it is taken."""
+
+    def answer(query: zenoh.Query) -> None:
+        raw = query.payload.to_bytes()
+
+        def later() -> None:
+            query.reply_err(b"Timeout")
+            time.sleep(0.02)
+            query.reply(query.key_expr, seal(_good(pb.Observation.FromString(raw)), raw))
+            query.drop()
+
+        threading.Thread(target=later, daemon=True).start()
+
+    session = zsession()
+    queryable = session.declare_queryable(keys.infer("default"), answer, complete=True)
+    token = session.liveliness().declare_token(keys.alive_server("scripted"))
+    client = _client(zsession())
+    _wait_alive(client)
+    result = client.request(_obs())
+    assert result.decision is not None, (result.failure, result.detail)
+    assert result.discarded[FallbackReason.SERVER_ERROR] == 1
+    client.close()
+    token.undeclare()
+    queryable.undeclare()
+
+
 def test_liveliness_tracks_server_death(zsession) -> None:  # type: ignore[no-untyped-def]
     server_session = zsession()
-    server = FakeServer(server_session, lambda obs: [_good(obs).SerializeToString()], server_id="gpu-7")
+    server = FakeServer(server_session, lambda obs: [_good(obs)], server_id="gpu-7")
     client = _client(zsession())
     _wait_alive(client)
     assert client.liveness.alive == {"gpu-7"}

@@ -22,6 +22,7 @@ import zenoh
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from transformers import Qwen3VLForConditionalGeneration
 
 from edge_agent.inference import InferenceClient
@@ -37,6 +38,7 @@ from services.domain import FallbackReason
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
 from tests.base_lock import batch_in_flight
+from tests.trust import server_key_file, trust_for
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -51,6 +53,7 @@ class Stack:
     http: str
     server: ModelServer
     session: zenoh.Session
+    key: Ed25519PrivateKey  # the server's decision signing key, pinned by every cart here
 
     def admin(self, op: int, **fields: object) -> pb.ModelStatus:
         return send_command(self.session, SERVER, pb.ModelCommand(op=op, requested_by="pytest", **fields), 120)
@@ -72,6 +75,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     port = free_port()
     router = open_session(router_config(port))
     http_port = free_port()
+    key_file, key = server_key_file(work / "keys", SERVER)
     config = ServerConfig(
         server_id=SERVER,
         registry=str(root),
@@ -81,12 +85,13 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         http_port=http_port,
         admin_token=TOKEN,
         zenoh=client_config(port),
+        signing_key=str(key_file),
     )
     server = ModelServer(config)
     server.start()
     session = open_session(client_config(port))
     try:
-        yield Stack(root, port, f"http://127.0.0.1:{http_port}", server, session)
+        yield Stack(root, port, f"http://127.0.0.1:{http_port}", server, session, key)
     finally:
         session.close()
         server.close()
@@ -104,10 +109,10 @@ def _observation(cart: str, seq: int, jpeg: bytes) -> pb.Observation:
 
 
 def _client(
-    stack: Stack, cart: str, accept: tuple[str, ...] = (), deadline_s: float = 3.0
+    stack: Stack, cart: str, accept: dict[str, str] | None = None, deadline_s: float = 3.0
 ) -> tuple[zenoh.Session, InferenceClient]:
     session = open_session(client_config(stack.router_port))
-    client = InferenceClient(session, "default", cart, deadline_s, accept)
+    client = InferenceClient(session, "default", cart, deadline_s, trust_for([(SERVER, stack.key)], accept))
     end = time.monotonic() + 10
     while not client.liveness.alive and time.monotonic() < end:
         time.sleep(0.02)
@@ -278,16 +283,21 @@ def test_activation_is_refused_while_a_cart_is_autonomous_unless_forced(stack: S
 
 def test_a_cart_pinned_to_a_version_falls_back_on_any_other(stack: Stack) -> None:
     _activate(stack, "bilivla/1.1")
-    session, client = _client(stack, "cart-pin", accept=("bilivla/1.0",))
+    session, client = _client(stack, "cart-pin", accept={"bilivla/1.0": stack.digest("bilivla/1.0")})
+    bogus, bogus_client = _client(stack, "cart-bogus", accept={"bilivla/1.0": "0" * 64})
     try:
         result = client.request(_observation("cart-pin", 1, _frame(1)))
         assert result.decision is None and result.failure is FallbackReason.UNACCEPTED_MODEL
         assert "bilivla/1.1" in result.detail
         _activate(stack, "bilivla/1.0")
         assert client.request(_observation("cart-pin", 2, _frame(1))).decision is not None
+        # The pin is the digest, not the name: the accepted version under another digest is refused too.
+        other = bogus_client.request(_observation("cart-bogus", 1, _frame(1)))
+        assert other.decision is None and other.failure is FallbackReason.UNACCEPTED_MODEL
     finally:
-        client.close()
-        session.close()
+        for c, s in ((client, session), (bogus_client, bogus)):
+            c.close()
+            s.close()
 
 
 def test_shadow_never_changes_what_a_cart_receives(stack: Stack) -> None:

@@ -598,6 +598,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     from services.processes import ProcessGroup, free_port, wait_port
     from services.wire import STAGE_TO_PB
     from services.zenoh_session import open_session
+    from tests.trust import server_keys_file, signing_args
 
     _tool("prometheus")  # fail before starting anything
     workdir = tmp_path_factory.mktemp("monitoring")
@@ -607,10 +608,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     with ProcessGroup(logs) as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(router_port, 30.0, router)
-        server = procs.start(
-            "server", ["serve", "--connect", endpoint, "--server-id", "prom-server", "--http-port", str(server_port)]
-        )
+        serve = ["serve", "--connect", endpoint, "--server-id", "prom-server", "--http-port", str(server_port)]
+        server = procs.start("server", [*serve, *signing_args()])
         edge_args = ["--cart-id", CART, "--connect", endpoint, "--step-hz", "4", "--deadline", "0.2"]
+        edge_args += ["--set", f"trust.server_keys_file={server_keys_file(['prom-server'])}"]
         edge_args += ["--metrics-port", str(edge_port), *SIM_CAN_ARGS, *LIGHT_CAMERA]
         edge = procs.start("edge", ["edge", "--sim", "--sim-seed", "7", *edge_args])
         config = prometheus_config(edge_port, server_port)

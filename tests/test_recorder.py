@@ -497,6 +497,7 @@ def test_record_export_writes_the_evaluation_dataset_layout(tmp_path: Path) -> N
 
 def _edge_args(endpoint: str, cart: str, directory: Path, *extra: str) -> list[str]:
     from apps.demo import SIM_CAN_ARGS
+    from tests.trust import SCRIPTED, server_keys_file
 
     return [
         "edge",
@@ -514,6 +515,8 @@ def _edge_args(endpoint: str, cart: str, directory: Path, *extra: str) -> list[s
         *SIM_CAN_ARGS,
         "--set",
         f"recorder.directory={directory}",
+        "--set",
+        f"trust.server_keys_file={server_keys_file([SCRIPTED])}",  # the scripted server signs as it
         *extra,
     ]
 
@@ -530,7 +533,7 @@ def _autonomous_edge(
     cart = f"cart-{uuid.uuid4().hex[:6]}"
     server = ScriptedServer(
         zsession(),
-        lambda obs, n: [(0.0, decision(obs, pb.ACTION_LEFT if n % 2 else pb.ACTION_RIGHT).SerializeToString())],
+        lambda obs, n: [(0.0, decision(obs, pb.ACTION_LEFT if n % 2 else pb.ACTION_RIGHT))],
     )
     link = CartLink(zsession(), cart, operator_id="test")
     try:

@@ -17,6 +17,7 @@ from model_server.decision_schema import ParsedDecision, parse_decision
 from protos import pb
 from services.codec import encode_jpeg
 from services.processes import ProcessGroup, free_port, wait_port
+from tests.trust import SERVER_KEY, signing_args, trust_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -53,10 +54,11 @@ def test_tiny_checkpoint_served_over_zenoh_and_http(tmp_path: Path, zsession, ro
                 f"tcp/127.0.0.1:{router_port}",
                 "--http-port",
                 str(http_port),
+                *signing_args(),
             ],
         )
         wait_port(http_port, 120, server)
-        client = InferenceClient(zsession(), "default", "cart-1", 2.0)
+        client = InferenceClient(zsession(), "default", "cart-1", 2.0, trust_for([("gpu-tiny", SERVER_KEY)]))
         end = time.monotonic() + 30
         while not client.liveness.alive and time.monotonic() < end:
             time.sleep(0.05)

@@ -262,6 +262,7 @@ def test_the_packed_versions_are_served_over_zenoh(work: Work, trained: dict[str
     from services.codec import encode_jpeg
     from services.processes import free_port
     from services.zenoh_session import client_config, open_session, router_config
+    from tests.trust import SERVER_KEY, signing_args, trust_for
 
     registry = Path(str(trained["registry"]))
     frame = encode_jpeg((np.random.default_rng(5).random((480, 640, 3)) * 255).astype(np.uint8))
@@ -276,11 +277,12 @@ def test_the_packed_versions_are_served_over_zenoh(work: Work, trained: dict[str
                 version=f"bilivla/{version}",
                 device="cpu",
                 zenoh=client_config(port),
+                signing_key=signing_args()[1].removeprefix("signing_key="),
             )
             server = ModelServer(config)
             server.start()
             session = open_session(client_config(port))
-            client = InferenceClient(session, version, "cart-train", 5.0, ())
+            client = InferenceClient(session, version, "cart-train", 5.0, trust_for([(f"train-{version}", SERVER_KEY)]))
             try:
                 end = time.monotonic() + 15
                 while not client.liveness.alive and time.monotonic() < end:

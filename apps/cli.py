@@ -662,9 +662,18 @@ def certs_init(
             "deployment's identities, which deploy/zenoh/*.json5 name.",
         ),
     ] = None,
+    router_config: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--router-config",
+            help="A zenohd config whose access control to rewrite for every identity issued in DIRECTORY "
+            "(default: DIRECTORY/../zenoh/{cart,gpu}-router.json5 where they exist).",
+        ),
+    ] = None,
 ) -> None:
-    """Create a CA (once) and a certificate per identity; the common name is the role the routers check."""
-    from apps.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
+    """Create a CA (once), a certificate per identity (common name role-id), each server's decision
+    signing key, server-keys.toml for the carts, and the routers' access control for all of them."""
+    from apps.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity, update_router_configs
 
     try:
         written = init_certs(directory, [parse_identity(i) for i in identity or DEFAULT_IDENTITIES])
@@ -674,6 +683,11 @@ def certs_init(
     for path in written:
         typer.echo(f"wrote {path} and its key")
     typer.echo(f"CA: {directory / 'ca.pem'} (keep {directory / 'ca-key.pem'} offline)")
+    typer.echo(f"server decision keys: {directory / 'server-keys.toml'} (a cart's trust.server_keys_file)")
+    siblings = [directory.parent / "zenoh" / f"{name}-router.json5" for name in ("cart", "gpu")]
+    configs = router_config if router_config is not None else [p for p in siblings if p.is_file()]
+    for path in update_router_configs(directory, configs):
+        typer.echo(f"access control of every identity in {directory} written to {path}")
 
 
 def main() -> None:

@@ -79,6 +79,16 @@ def sim_truth(cart_id: str) -> str:
 ALIVE_SERVERS = f"{ROOT}/alive/server/*"
 ALL_CART_STATES = f"{ROOT}/cart/*/state"
 ALIVE_CARTS = f"{ROOT}/alive/cart/*"
+# Patterns for the routers' access control (apps/acl.py).
+EVERYTHING = f"{ROOT}/**"
+ALL_POOLS = f"{ROOT}/infer/*"
+ALL_SERVER_ADMIN = f"{ROOT}/server/*/admin/**"
+ALL_ALIVE = f"{ROOT}/alive/**"
+
+
+def every_cart(topic: str) -> str:
+    """``bilivla/cart/*/<topic>``: that topic of every cart."""
+    return cart("x", topic).replace("/x/", "/*/")
 
 
 def last_segment(key: str) -> str:

@@ -1,6 +1,8 @@
 """The deployment's Zenoh security, on loopback: the very config files of deploy/zenoh/ in a Python
 router (the same TLS and access-control code as zenohd), certificates from `bilivla certs init`, and
-each role's allowed and denied paths proved with real sessions."""
+each role's allowed and denied paths proved with real sessions. The router runs the policy that
+`bilivla certs init` wrote after a second cart was added with one command, so two carts and two servers
+prove that none can speak for another."""
 
 from __future__ import annotations
 
@@ -16,9 +18,11 @@ import pytest
 import zenoh
 from cryptography import x509
 
+from apps.acl import access_control, read_json5
 from apps.certs import DEFAULT_IDENTITIES, CertError, init_certs, parse_identity
-from edge_agent.inference import InferenceClient
-from model_server.admin import send_command
+from edge_agent.config import TrustConfig
+from edge_agent.inference import DecisionTrust, InferenceClient
+from model_server.admin import admin_key, send_command
 from model_server.config import ServerConfig
 from model_server.server import ModelServer
 from protos import pb
@@ -26,6 +30,7 @@ from services import keys
 from services.codec import encode_jpeg
 from services.config import TlsConfig, ZenohConfig
 from services.processes import free_port
+from services.signing import DecisionVerifier
 from services.zenoh_session import ZenohConnectError, open_session
 
 pytestmark = pytest.mark.timeout(120)
@@ -36,15 +41,25 @@ CONFIGS = ROOT / "deploy" / "zenoh"
 
 def _json5(path: Path) -> dict[str, object]:
     """Our config files are JSON with // comment lines (valid JSON5)."""
-    text = "\n".join(line for line in path.read_text().splitlines() if not line.lstrip().startswith("//"))
-    loaded: dict[str, object] = json.loads(text)
-    return loaded
+    return read_json5(path)[1]
 
 
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The example deployment's identities, then a second cart added with one command, which rewrites
+    the access control of a copy of the GPU router's config (``gpu-router.json5`` in the directory)."""
+    import shutil
+    import subprocess
+    import sys
+
     directory = tmp_path_factory.mktemp("certs")
     init_certs(directory, [parse_identity(i) for i in DEFAULT_IDENTITIES])
+    shutil.copy(CONFIGS / "gpu-router.json5", directory / "gpu-router.json5")
+    command = [sys.executable, "-m", "apps.cli", "certs", "init", str(directory), "--identity", "edge:cart-2"]
+    command += ["--router-config", str(directory / "gpu-router.json5")]
+    added = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert added.returncode == 0, added.stderr
+    assert "access control of every identity" in added.stdout
     return directory
 
 
@@ -54,7 +69,7 @@ Client = Callable[[str], zenoh.Session]
 @pytest.fixture(scope="module")
 def router(certs: Path) -> Iterator[tuple[int, Client]]:
     port = free_port()
-    config = zenoh.Config.from_file(str(CONFIGS / "gpu-router.json5"))
+    config = zenoh.Config.from_file(str(certs / "gpu-router.json5"))
     config.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
     tls = {
         "root_ca_certificate": "ca.pem",
@@ -91,7 +106,12 @@ def _client_config(certs: Path, port: int, common_name: str, ca: Path | None = N
 @pytest.fixture(scope="module")
 def server(router: tuple[int, Client], certs: Path) -> Iterator[ModelServer]:
     port, _ = router
-    model_server = ModelServer(ServerConfig(server_id="gpu-1", zenoh=_client_config(certs, port, "server-gpu-1")))
+    config = ServerConfig(
+        server_id="gpu-1",
+        zenoh=_client_config(certs, port, "server-gpu-1"),
+        signing_key=str(certs / "server-gpu-1-decision-key.pem"),
+    )
+    model_server = ModelServer(config)
     model_server.start()
     try:
         yield model_server
@@ -123,8 +143,10 @@ def test_both_routers_enforce_one_policy_with_mtls_and_no_scouting() -> None:
         assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
         endpoints = config["listen"]["endpoints"] + config["connect"]["endpoints"]  # type: ignore[index]
         assert endpoints and all(e.startswith("tls/") for e in endpoints)
-    # Every common name the policy names is one `bilivla certs init` issues by default.
-    issued = {parse_identity(i).common_name for i in DEFAULT_IDENTITIES}
+    # The committed policy is exactly what `bilivla certs init` writes for the identities it issues by default.
+    identities = [parse_identity(i) for i in DEFAULT_IDENTITIES]
+    assert gpu["access_control"] == access_control((i.role, i.name) for i in identities)
+    issued = {i.common_name for i in identities}
     named = {cn for s in gpu["access_control"]["subjects"] for cn in s["cert_common_names"]}  # type: ignore[index]
     assert named == issued
 
@@ -135,6 +157,7 @@ def test_certs_carry_role_names_and_loopback_sans_and_are_never_overwritten(cert
     assert cert.issuer == ca.subject
     cert.verify_directly_issued_by(ca)
     assert cert.subject.get_attributes_for_oid(x509.NameOID.COMMON_NAME)[0].value == "router-gpu"
+    assert cert.subject.get_attributes_for_oid(x509.NameOID.ORGANIZATIONAL_UNIT_NAME)[0].value == "router"
     sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert "gpu-router" in sans.get_values_for_type(x509.DNSName)
     assert "localhost" in sans.get_values_for_type(x509.DNSName)
@@ -143,6 +166,11 @@ def test_certs_carry_role_names_and_loopback_sans_and_are_never_overwritten(cert
     assert stat.S_IMODE((certs / "ca-key.pem").stat().st_mode) == 0o600
     with pytest.raises(CertError, match="exists"):
         init_certs(certs, [parse_identity("edge:cart-1")])
+    # Every server has its decision key (private) and every one of them is in the carts' server-keys.toml.
+    for server in ("gpu-1", "gpu-2"):
+        assert stat.S_IMODE((certs / f"server-{server}-decision-key.pem").stat().st_mode) == 0o600
+    pinned = TrustConfig(server_keys_file=str(certs / "server-keys.toml")).pinned_keys()
+    assert set(pinned) == {"gpu-1", "gpu-2"}
     with pytest.raises(CertError, match="role:name"):
         parse_identity("surgeon:alice")
 
@@ -187,10 +215,78 @@ def test_only_the_edge_publishes_its_carts_state_and_only_operators_command(rout
     assert stage == [b"from an operator"]
 
 
-def test_the_decision_path_meets_its_deadline_with_tls(router: tuple[int, Client], server: ModelServer) -> None:
+def test_two_carts_none_speaks_or_hears_for_the_other(router: tuple[int, Client]) -> None:
+    """cart-2 joined with one `bilivla certs init` command: it speaks on its own keys, never cart-1's."""
+    _, client = router
+    watcher = client("operator-console")
+    states = {cart: _received(watcher, keys.state(cart)) for cart in ("cart-1", "cart-2")}
+    carts_alive: list[str] = []
+    watcher.liveliness().declare_subscriber(
+        keys.ALIVE_CARTS, lambda s: carts_alive.append(keys.last_segment(str(s.key_expr))), history=True
+    )
+    cart1, cart2 = client("edge-cart-1"), client("edge-cart-2")
+    heard_by_cart2 = _received(cart2, keys.control("cart-1"))  # eavesdropping on cart-1's operator
+    own_control = _received(cart2, keys.control("cart-2"))
+    time.sleep(0.3)  # declarations reach the router
+    cart2.liveliness().declare_token(keys.alive_cart("cart-1"))  # cart-2 claiming to be cart-1
+    cart2.put(keys.state("cart-1"), b"cart-2 speaking for cart-1")
+    cart2.put(keys.state("cart-2"), b"cart-2 itself")
+    operator = client("operator-cli")
+    operator.put(keys.control("cart-1"), b"for cart-1 only")
+    operator.put(keys.control("cart-2"), b"for cart-2")
+    assert _wait(lambda: bool(states["cart-2"]) and bool(own_control))
+    time.sleep(0.3)  # anything denied would have arrived by now
+    assert states == {"cart-1": [], "cart-2": [b"cart-2 itself"]}
+    assert heard_by_cart2 == [] and own_control == [b"for cart-2"]
+    assert "cart-1" not in carts_alive
+    cart1.liveliness().declare_token(keys.alive_cart("cart-1"))  # the check can pass
+    assert _wait(lambda: "cart-1" in carts_alive)
+
+
+def test_a_server_certificate_cannot_act_for_another_server_id(router: tuple[int, Client], server: ModelServer) -> None:
+    """server-gpu-2 may declare and answer only bilivla/server/gpu-2/admin/** and bilivla/alive/server/gpu-2."""
+    _, client = router
+    impostor = client("server-gpu-2")
+    forged: list[str] = []
+
+    def forge(query: zenoh.Query) -> None:
+        forged.append(str(query.key_expr))
+        status = pb.ModelStatus(ok=True, server_id="gpu-1", message="forged by gpu-2")
+        query.reply(query.key_expr, status.SerializeToString())
+
+    impostor.declare_queryable(keys.server_admin("gpu-1"), forge)
+    impostor.liveliness().declare_token(keys.alive_server("gpu-3"))  # an id it has no certificate for
+    watcher = client("admin-ops")
+    servers_alive: list[str] = []
+    watcher.liveliness().declare_subscriber(
+        keys.ALIVE_SERVERS, lambda s: servers_alive.append(keys.last_segment(str(s.key_expr))), history=True
+    )
+    time.sleep(0.3)
+    listing = pb.ModelCommand(op=pb.MODEL_OP_LIST, requested_by="pytest")
+    replies = list(watcher.get(admin_key("gpu-1", pb.MODEL_OP_LIST), payload=listing.SerializeToString(), timeout=3))
+    answers = [pb.ModelStatus.FromString(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+    assert [a.message for a in answers if a.message] == [] and len(answers) == 1  # only the real gpu-1
+    assert answers[0].active.name == "reference-detector"
+    assert forged == [], "the impostor must not even see the query"
+    assert _wait(lambda: "gpu-1" in servers_alive) and "gpu-3" not in servers_alive
+    # The check can pass: gpu-2 answers its own admin key and announces its own id.
+    impostor.declare_queryable(keys.server_admin("gpu-2"), forge)
+    impostor.liveliness().declare_token(keys.alive_server("gpu-2"))
+    time.sleep(0.3)
+    status = send_command(watcher, "gpu-2", listing, timeout_s=3)
+    assert status.message == "forged by gpu-2"
+    assert _wait(lambda: "gpu-2" in servers_alive)
+
+
+def test_the_decision_path_meets_its_deadline_with_tls(
+    router: tuple[int, Client], server: ModelServer, certs: Path
+) -> None:
     _, client = router
     deadline = 0.25
-    inference = InferenceClient(client("edge-cart-1"), "default", "cart-1", deadline)
+    # The cart's trust, as deployed: the server keys `bilivla certs init` wrote.
+    pinned = TrustConfig(server_keys_file=str(certs / "server-keys.toml")).pinned_keys()
+    trust = DecisionTrust(DecisionVerifier(pinned))
+    inference = InferenceClient(client("edge-cart-1"), "default", "cart-1", deadline, trust)
     assert _wait(lambda: bool(inference.liveness.alive), 5)
     jpeg = encode_jpeg(np.full((480, 640, 3), 90, np.uint8))
     latencies = []
@@ -201,6 +297,7 @@ def test_the_decision_path_meets_its_deadline_with_tls(router: tuple[int, Client
         observation.deadline_s = deadline
         result = inference.request(observation)
         assert result.decision is not None, (seq, result.failure, result.detail)
+        assert result.decision.server_id == "gpu-1"
         latencies.append(result.latency_s)
     inference.close()
     assert max(latencies) < deadline

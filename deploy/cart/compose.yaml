@@ -79,6 +79,9 @@ services:
       - zenoh.tls.private_key=/etc/bilivla/certs/edge-${BILIVLA_CART_ID:-cart-1}-key.pem
       - --set
       - recorder.directory=/var/lib/bilivla/recordings
+      # The model servers' decision keys (bilivla certs init): only their signed decisions move the cart.
+      - --set
+      - trust.server_keys_file=/etc/bilivla/certs/server-keys.toml
     environment:
       # Read by the image's health check only: follow metrics_port of the cart's config.
       BILIVLA_HEALTH_URL: http://127.0.0.1:${BILIVLA_METRICS_PORT:-9101}/metrics

@@ -36,6 +36,7 @@ x-model-server: &model-server
       --set zenoh.tls.root_ca_certificate=/etc/bilivla/certs/ca.pem
       --set "zenoh.tls.certificate=/etc/bilivla/certs/server-$$BILIVLA_SERVER_ID.pem"
       --set "zenoh.tls.private_key=/etc/bilivla/certs/server-$$BILIVLA_SERVER_ID-key.pem"
+      --set "signing_key=/etc/bilivla/certs/server-$$BILIVLA_SERVER_ID-decision-key.pem"
   environment: &server-env
     BILIVLA_SERVER_ID: gpu-1
     # Also what the image's health check asks for /ready.

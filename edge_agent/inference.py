@@ -16,6 +16,10 @@ and, when the cart pins versions, from an accepted version *and digest*. ``Reply
 valid decision and keeps reading until the query ends or the deadline: an identical second decision
 is counted and ignored; a different one makes the step ``CONFLICTING_REPLIES`` (the edge cannot know
 which to trust). Everything discarded is counted by reason.
+
+Zenoh drops a DROP message when its transmission queue stays full (see
+``services.zenoh_session.REAL_TIME_QUEUE_BATCHES``): when a query ends with no reply at all while a
+server is alive and at least ``RETRY_MIN_BUDGET`` of the deadline is left, the client asks once more.
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ from services.signing import DecisionVerifier, observation_digest
 from services.wire import PB_TO_ACTION, PB_TO_TARGET, box_from_pb
 
 log = logging.getLogger(__name__)
+
+# A query that ended without any reply is sent once more only while this share of the deadline is left.
+RETRY_MIN_BUDGET = 0.4
 
 # How a signed failure status for this very request ends the step.
 _STATUS_REASONS: dict[int, FallbackReason] = {
@@ -223,6 +230,7 @@ class InferenceResult:
     detail: str = ""
     started_mono: float = 0.0  # when the request went out, edge monotonic clock
     duplicates: int = 0  # identical second decisions, counted and ignored
+    retried: bool = False  # the query ended without any reply and was sent once more
 
 
 class ServerLiveness:
@@ -300,18 +308,35 @@ class InferenceClient:
         request = Request(self.cart_id, observation.epoch, observation.seq, observation_digest(payload))
         tally = ReplyTally()
         finalised = self._read(replies, request, tally, deadline)
+        retried = False
+        left = deadline - time.monotonic()
+        if finalised and tally.replies == 0 and left >= RETRY_MIN_BUDGET * self.deadline_s and self.liveness.alive:
+            # Nothing came back, not even an error: the query or its reply was dropped on the way (or
+            # the routes are settling). Once more while the budget allows.
+            retried = True
+            replies = self._session.get(
+                self._key,
+                payload=payload,
+                target=zenoh.QueryTarget.BEST_MATCHING,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=left,
+                congestion_control=zenoh.CongestionControl.DROP,  # the querier's settings, once more
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            finalised = self._read(replies, request, tally, deadline)
         latency = time.monotonic() - start
         if tally.decision is not None and tally.failure is None:
-            return InferenceResult(tally.decision, None, latency, tally.discarded, "", start, tally.duplicates)
+            return InferenceResult(tally.decision, None, latency, tally.discarded, "", start, tally.duplicates, retried)
         if tally.replies == 0 and finalised:
-            tally.details.append("no queryable matched the pool")
+            tally.details.append("no queryable matched the pool" + (" (twice)" if retried else ""))
             reason = FallbackReason.NO_SERVER
         else:
             reason = tally.failure_reason(FallbackReason.DEADLINE_MISS)
         if not tally.details:
             tally.details.append(f"no valid reply within {self.deadline_s * 1000:.0f} ms")
         detail = "; ".join(d for d in tally.details[-3:] if d)
-        return InferenceResult(None, reason, latency, tally.discarded, detail, start, tally.duplicates)
+        return InferenceResult(None, reason, latency, tally.discarded, detail, start, tally.duplicates, retried)
 
     def _read(self, replies: zenoh.Handler[zenoh.Reply], request: Request, tally: ReplyTally, deadline: float) -> bool:
         """Feed ``tally`` until the query ends (True), the deadline passes or the outcome is final (False)."""

@@ -54,6 +54,11 @@ class EdgeMetrics:
             "Second replies identical to the decision already held for the request (counted and ignored).",
             registry=registry,
         )
+        self.request_retries = Counter(
+            "bilivla_edge_request_retries_total",
+            "Requests sent a second time because the first query ended without any reply.",
+            registry=registry,
+        )
         self.decision_verification = Gauge(
             "bilivla_edge_decision_verification",
             "1 when every decision must carry a pinned server's signature, 0 when verification is off (development).",

@@ -127,6 +127,8 @@ class MetricsSubscriber:
                 m.discarded_replies.labels(reason=reason.value).inc(count)
             if result.duplicates:
                 m.duplicate_replies.inc(result.duplicates)
+            if result.retried:
+                m.request_retries.inc()
         if record.frame is not None:
             m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))
 

@@ -18,6 +18,16 @@ from services.config import ZenohConfig
 
 log = logging.getLogger(__name__)
 
+# Batches of 64 KiB in each link's real-time transmission queue (Zenoh's default is 2, its maximum 16).
+# The request path (Observation out, SignedDecision back, the query's final) runs at real-time priority
+# with DROP congestion control, and Zenoh drops such a message when no batch frees within 1 ms (later
+# fragments of a large one: a few ms more); after one drop it drops every further message of that
+# priority until a batch frees. With 2 batches, one batch's replies (each an express message, like
+# its final) or a few frames in fragments were enough to lose requests whenever the process's single
+# transmit thread was not scheduled for a millisecond: measured with 4 carts at 10 Hz on a loaded
+# 2-core machine, 19 of ~770 requests in 5 of 5 runs at 2 batches, 0 of ~880 in 5 runs at 16.
+REAL_TIME_QUEUE_BATCHES = 16
+
 
 class ZenohConnectError(ConnectionError):
     """A session could not be opened (client mode with no router answering, a bad endpoint …)."""
@@ -35,6 +45,11 @@ def build_config(config: ZenohConfig) -> zenoh.Config:
     put("listen/endpoints", list(config.listen))
     put("scouting/multicast/enabled", config.scouting)
     put("scouting/gossip/enabled", config.scouting or config.mode != "client")
+    put("transport/link/tx/queue/size/real_time", REAL_TIME_QUEUE_BATCHES)
+    # Zenoh's implicit shared-memory transport (payloads >= 3 KB between processes of one host) made the
+    # first frames of every new session cost 30-160 ms instead of 0.5-0.8 ms (measured here, load ~10):
+    # a fresh cart's first decision could miss its deadline. Nothing of ours needs it; hosts talk TCP.
+    put("transport/shared_memory/enabled", False)
     tls = config.tls
     if tls.root_ca_certificate:
         put("transport/link/tls/root_ca_certificate", tls.root_ca_certificate)

@@ -204,6 +204,34 @@ def test_an_error_reply_is_counted_and_never_ends_the_wait_whatever_it_says(zses
     queryable.undeclare()
 
 
+def test_a_query_that_ends_without_any_reply_is_sent_once_more_within_the_deadline(zsession) -> None:  # type: ignore[no-untyped-def]
+    """What a reply dropped by congestion control looks like when its final gets through: zero replies.
+    The client asks again while at least RETRY_MIN_BUDGET of the deadline is left."""
+    server = FakeServer(zsession(), lambda obs: [] if server.queries == 1 else [_good(obs)])
+    client = _client(zsession())
+    _wait_alive(client)
+    result = client.request(_obs())
+    assert result.decision is not None and result.retried
+    assert server.queries == 2
+    server.queries = 10  # from now on every query is answered at once: no retry
+    again = client.request(_obs(seq=6))
+    assert again.decision is not None and not again.retried
+    client.close()
+    server.close()
+
+
+def test_no_reply_twice_is_no_server(zsession) -> None:  # type: ignore[no-untyped-def]
+    server = FakeServer(zsession(), lambda obs: [])
+    client = _client(zsession())
+    _wait_alive(client)
+    result = client.request(_obs())
+    assert result.failure is FallbackReason.NO_SERVER and result.retried
+    assert "no queryable matched the pool (twice)" in result.detail
+    assert server.queries == 2
+    client.close()
+    server.close()
+
+
 def test_liveliness_tracks_server_death(zsession) -> None:  # type: ignore[no-untyped-def]
     server_session = zsession()
     server = FakeServer(server_session, lambda obs: [_good(obs)], server_id="gpu-7")

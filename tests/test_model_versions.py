@@ -134,6 +134,7 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
     swaps: list[tuple[float, float, str]] = [(0.0, 0.0, "bilivla/1.0")]
     seen: list[tuple[float, float, str, str, str]] = []
     failures: list[str] = []
+    retries = [0]
     running = threading.Event()
     running.set()
 
@@ -142,11 +143,7 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
         jpeg = _frame(index)
         seq = 0
         try:
-            # The first query of a fresh session can time out while Zenoh's routes settle (seen here
-            # once in a few runs under load): connect first, then count every request.
-            while client.request(_observation(f"cart-{index}", seq, jpeg)).decision is None and running.is_set():
-                seq += 1
-            ready.wait(30)
+            ready.wait(30)  # connected (the server's liveliness seen); every request from here on counts
             while running.is_set():
                 seq += 1
                 sent = time.monotonic()
@@ -156,6 +153,7 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
                 else:
                     model = result.decision.message.model
                     seen.append((sent, time.monotonic(), f"{model.name}/{model.version}", model.digest, ""))
+                retries[0] += result.retried
                 time.sleep(max(0.0, 0.1 - (time.monotonic() - sent)))  # 10 Hz
         finally:
             client.close()
@@ -188,22 +186,19 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
     for thread in carts:
         thread.join(30)
 
-    # No request lost by the server: everything it received while the versions changed under it was
-    # answered with a decision (no error, cancellation, supersession or drop). Zenoh itself does not
-    # promise every query a reply: in about one run in three here one or two of ~150 requests saw
-    # "no queryable matched" or a 3 s timeout with no reply (the request path uses DROP congestion
-    # control so that it never blocks); the edge falls back on those. Bounded here, not hidden, and not
-    # yet explained: whether the query or its reply is lost is still to be found.
+    # Nothing lost: every request of every cart got its decision, and the server answered everything it
+    # received with one (no error, cancellation, supersession or drop) while the versions changed. The
+    # misses this test used to see (about one run in three: "no queryable matched" or a timeout with no
+    # reply) were Zenoh dropping DROP messages from a 2-batch real-time queue while the transmit thread
+    # was not scheduled (services/zenoh_session.py: REAL_TIME_QUEUE_BATCHES); a query that still ends
+    # without any reply is asked again within its deadline, and counted here.
     after = outcomes()
     answered = {n: after[n] - before[n] for n in after}
-    assert answered["ok"] >= len(seen), (answered, len(seen), failures)
+    assert failures == [], (failures, retries[0], answered)
+    assert answered["ok"] >= len(seen), (answered, len(seen))
     assert {n: v for n, v in answered.items() if n != "ok" and v} == {}, answered
-    transport = ("deadline_miss", "no_server")
-    # Seen in CI: up to 3 of ~150 in one run; an open defect (see the issue notes), bounded at 5 %.
-    assert len(failures) <= max(2, 0.05 * (len(seen) + len(failures))), failures
-    assert all(any(t in f for t in transport) for f in failures), failures
-    assert all(f.endswith(" ") or "no queryable" in f for f in failures), failures  # no server-side reason
     assert len(seen) >= 20  # ~6 s of 4 carts; far fewer than 10 Hz each on a loaded 2-core machine
+    print(f"{len(seen)} requests, none lost, {retries[0]} asked a second time")
     digests = {ref: stack.digest(ref) for ref in ("bilivla/1.0", "bilivla/1.1", "bilivla/1.2")}
     versions = set()
     for sent, received, ref, digest, _ in seen:

@@ -149,6 +149,7 @@ def test_both_routers_enforce_one_policy_with_mtls_and_no_scouting() -> None:
     issued = {i.common_name for i in identities}
     named = {cn for s in gpu["access_control"]["subjects"] for cn in s["cert_common_names"]}  # type: ignore[index]
     assert named == issued
+    assert gpu["transport"]["link"]["tx"]["queue"]["size"]["real_time"] == 16  # type: ignore[index]
 
 
 def test_certs_carry_role_names_and_loopback_sans_and_are_never_overwritten(certs: Path) -> None:

@@ -24,6 +24,9 @@ from tests.trust import seal, trust_for
 pytestmark = pytest.mark.timeout(60)
 
 DEADLINE = 0.2
+# The retry tests need both queries to end within the budget, on a machine under any load: a first
+# query that ends past 60 % of a 0.2 s deadline is not asked again (RETRY_MIN_BUDGET), by design.
+RETRY_DEADLINE = 1.0
 
 
 def _good(obs: pb.Observation, **changes: object) -> pb.Decision:
@@ -68,8 +71,8 @@ class FakeServer:
         self._queryable.undeclare()
 
 
-def _client(session: zenoh.Session) -> InferenceClient:
-    return InferenceClient(session, "default", "cart-1", DEADLINE, trust_for())
+def _client(session: zenoh.Session, deadline_s: float = DEADLINE) -> InferenceClient:
+    return InferenceClient(session, "default", "cart-1", deadline_s, trust_for())
 
 
 def _wait_alive(client: InferenceClient) -> None:
@@ -208,7 +211,7 @@ def test_a_query_that_ends_without_any_reply_is_sent_once_more_within_the_deadli
     """What a reply dropped by congestion control looks like when its final gets through: zero replies.
     The client asks again while at least RETRY_MIN_BUDGET of the deadline is left."""
     server = FakeServer(zsession(), lambda obs: [] if server.queries == 1 else [_good(obs)])
-    client = _client(zsession())
+    client = _client(zsession(), RETRY_DEADLINE)
     _wait_alive(client)
     result = client.request(_obs())
     assert result.decision is not None and result.retried
@@ -222,7 +225,7 @@ def test_a_query_that_ends_without_any_reply_is_sent_once_more_within_the_deadli
 
 def test_no_reply_twice_is_no_server(zsession) -> None:  # type: ignore[no-untyped-def]
     server = FakeServer(zsession(), lambda obs: [])
-    client = _client(zsession())
+    client = _client(zsession(), RETRY_DEADLINE)
     _wait_alive(client)
     result = client.request(_obs())
     assert result.failure is FallbackReason.NO_SERVER and result.retried

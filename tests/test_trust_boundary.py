@@ -47,8 +47,10 @@ from tests.trust import SCRIPTED, pinned, seal, server_key_file, trust_for
 
 pytestmark = pytest.mark.timeout(60)
 
-DEADLINE = 0.12
-STEP_HZ = 5.0
+# A budget that a scripted reply sent at once meets even at load 25 on two cores (0.12 s did not: a
+# step then failed by deadline_miss before the attack's reply was judged).
+DEADLINE = 0.3
+STEP_HZ = 2.5
 ATTACK = pb.ACTION_LEFT  # what every attack asks for: a bend, which a retreat never makes
 
 Script = Callable[[pb.Observation, int], list[tuple[float, pb.Decision | bytes | None]]]

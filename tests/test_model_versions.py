@@ -167,7 +167,8 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
     registry = stack.server.registry
 
     def outcomes() -> dict[str, float]:
-        names = ("ok", "format_failure", "deadline_exceeded", "superseded", "overloaded", "cancelled", "error")
+        names = ("ok", "format_failure", "deadline_exceeded", "late", "superseded", "overloaded", "cancelled")
+        names += ("bad_request", "error")
         return {n: registry.get_sample_value("bilivla_server_requests_total", {"outcome": n}) or 0.0 for n in names}
 
     before = outcomes()  # every cart finished connecting before the barrier: nothing is in flight

@@ -259,6 +259,8 @@ def run_agent(args: argparse.Namespace) -> None:
         "wall_detector.enabled": False,
         "camera.max_frame_age_s": 0.5,
         "recorder.enabled": False,
+        # The decision keys the agent pins (the server answering it signs as a model server does).
+        "trust.server_keys_file": args.server_keys_file,
     }
     config = load(None, EdgeConfig, settings)
     config.can = can_config(args)
@@ -290,6 +292,7 @@ def main() -> None:
     parser.add_argument("--connect", default="", help="agent: the Zenoh router")
     parser.add_argument("--cart-id", default="rig-cart", help="agent: the cart's id")
     parser.add_argument("--step-hz", type=float, default=5.0, help="agent: model steps per second")
+    parser.add_argument("--server-keys-file", default="", help="agent: trust.server_keys_file, the pinned server keys")
     args = parser.parse_args()
     # As apps.edge.run_edge does: every thread of the edge's process at the lowest real-time priority.
     make_current_thread_realtime(EdgeConfig.process_realtime_priority, "the edge process")

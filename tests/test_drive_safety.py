@@ -49,6 +49,7 @@ from sim.can_gateway import SocketcandGateway
 from sim.drives import EMCY_OVERCURRENT, PowerState, SimulatedCart, SimulatedDrive
 from tests.sim_harness import ScriptedServer, SimEdge, decision
 from tests.test_console import console_service  # noqa: F401 - the fixture, by name
+from tests.trust import SCRIPTED, server_keys_file
 from tests.waiting import HOST_STALL_S, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -438,11 +439,12 @@ def test_a_frozen_edge_agent_latches_the_lost_heartbeat_not_a_stale_camera(
     gateway, cart = gateway_cart
     cart_id = f"frozen-{uuid.uuid4().hex[:6]}"
     bends = [pb.ACTION_LEFT, pb.ACTION_RIGHT]
-    server = ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=bends[n % 2]).SerializeToString())])
+    server = ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=bends[n % 2]))])
     states = edge_watch(cart_id)
     endpoint = f"tcp/127.0.0.1:{router_port}"
     try:
-        with rig("agent", gateway, quick_stop_option, tmp_path, "--connect", endpoint, "--cart-id", cart_id) as edge:
+        agent = ["--connect", endpoint, "--cart-id", cart_id, "--server-keys-file", str(server_keys_file([SCRIPTED]))]
+        with rig("agent", gateway, quick_stop_option, tmp_path, *agent) as edge:
             edge.expect("ready", 60)
             from services.domain import ControlCommand, Stage
             from services.operator import CartLink
@@ -550,7 +552,7 @@ def sim_edge(router_port: int) -> Iterator[SimEdge]:
 
 def _bends(zsession: Callable[[], zenoh.Session]) -> ScriptedServer:
     actions = [pb.ACTION_LEFT, pb.ACTION_RIGHT]
-    return ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=actions[n % 2]).SerializeToString())])
+    return ScriptedServer(zsession(), lambda obs, n: [(0.0, decision(obs, action=actions[n % 2]))])
 
 
 def _sample(edge: SimEdge, name: str, **labels: str) -> float:
@@ -665,9 +667,9 @@ def test_the_wall_contact_limit_latches_counts_and_logs(
     edge = SimEdge(router_port, **{"supervisor.max_wall_contacts_per_stage": 5})
     wall = pb.BoundingBox(x=0.0, y=0.0, w=1.0, h=1.0)
 
-    def script(obs: pb.Observation, n: int) -> list[tuple[float, bytes | None]]:
+    def script(obs: pb.Observation, n: int) -> list[tuple[float, pb.Decision | bytes | None]]:
         answer = decision(obs, action=pb.ACTION_BACKWARD, bbox=wall) if n % 2 else decision(obs, pb.ACTION_LEFT)
-        return [(0.0, answer.SerializeToString())]
+        return [(0.0, answer)]  # sealed as a model server sends it
 
     server = ScriptedServer(zsession(), script)
     try:

@@ -195,11 +195,16 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
     # without any reply is asked again within its deadline, and counted here.
     after = outcomes()
     answered = {n: after[n] - before[n] for n in after}
-    assert failures == [], (failures, retries[0], answered)
+    # A request the server answered too late (the tiny model on a loaded CPU: outcome "late", or expired
+    # in its queue) is a deadline miss the server accounts for, not a lost one: every cart failure must be
+    # one of those, exactly; a request lost in transit has no such account and fails here.
+    late = answered["late"] + answered["deadline_exceeded"]
+    assert len(failures) == late, (failures, retries[0], answered)
+    assert all("deadline_miss" in f for f in failures), failures
     assert answered["ok"] >= len(seen), (answered, len(seen))
-    assert {n: v for n, v in answered.items() if n != "ok" and v} == {}, answered
+    assert {n: v for n, v in answered.items() if n not in ("ok", "late", "deadline_exceeded") and v} == {}, answered
     assert len(seen) >= 20  # ~6 s of 4 carts; far fewer than 10 Hz each on a loaded 2-core machine
-    print(f"{len(seen)} requests, none lost, {retries[0]} asked a second time")
+    print(f"{len(seen)} requests, none lost, {late:.0f} answered late, {retries[0]} asked a second time")
     digests = {ref: stack.digest(ref) for ref in ("bilivla/1.0", "bilivla/1.1", "bilivla/1.2")}
     versions = set()
     for sent, received, ref, digest, _ in seen:

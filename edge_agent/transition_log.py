@@ -1,10 +1,10 @@
 """The edge's text log of what the supervisor did, so that ``docker logs`` or the journal tell it.
 
-``TransitionLog`` is a supervisor listener: one line per mode transition, per fallback onset (with its
-reason and the bound it counts against) and per latched fault (its operator-readable message). Faults
-and estops are always logged; everything else is rate-limited per kind of line (``RateLimiter``: at
-most one line per ``interval_s``, the next one saying how many were suppressed), so a cart that
-oscillates between autonomous and fallback every step cannot flood the log.
+``TransitionLog`` is a supervisor listener: one line per mode transition and per fallback onset (with its
+reason and the bound it counts against); a latched fault has its own line, with its operator-readable
+message, from ``EdgeAgent._act``. Estops are always logged; everything else is rate-limited per kind
+of line (``RateLimiter``: at most one line per ``interval_s``, the next one saying how many were
+suppressed), so a cart that oscillates between autonomous and fallback every step cannot flood the log.
 """
 
 from __future__ import annotations
@@ -57,9 +57,9 @@ class TransitionLog:
         command = transition.command
         reason = command.reason if command is not None and command.reason is not None else transition.after.last_reason
         why = f" ({reason.value})" if reason is not None else ""
-        if after is Mode.FAULT and before is not Mode.FAULT:
-            log.error("FAULT latched%s: %s", why, transition.after.fault)
-        elif after is Mode.ESTOP and before is not Mode.ESTOP:
+        if after is Mode.FAULT:
+            return  # EdgeAgent._act logs every latched fault with its message ("fault latched (…)"), once
+        if after is Mode.ESTOP and before is not Mode.ESTOP:
             log.warning("EMERGENCY STOP from %s: drives quick-stopped", before.value)
         elif after is Mode.FALLBACK and before is not Mode.FALLBACK:
             allowed, suppressed = self.limiter.allow(("fallback", reason))

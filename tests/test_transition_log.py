@@ -1,5 +1,5 @@
-"""The edge's text log of the supervisor (edge_agent/transition_log.py): one line per transition,
-fallback onset and latched fault, with its reason; rate-limited except faults and estops."""
+"""The edge's text log of the supervisor (edge_agent/transition_log.py): one line per transition and
+fallback onset, with its reason; rate-limited except estops (latched faults: EdgeAgent's own line)."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def _succeed(supervisor: Supervisor) -> None:
     supervisor.handle(DecisionArrived(*request, Target.LUMEN, Box(0.4, 0.4, 0.2, 0.2), Action.FORWARD))
 
 
-def test_fallback_onset_and_the_latched_fault_are_each_one_line_with_the_reason(
+def test_a_fallback_onset_is_one_line_with_its_reason_and_the_fault_is_left_to_the_agent(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     with caplog.at_level(logging.INFO, logger=LOGGER):
@@ -56,9 +56,8 @@ def test_fallback_onset_and_the_latched_fault_are_each_one_line_with_the_reason(
     lines = [r.getMessage() for r in caplog.records if r.name == LOGGER]
     onsets = [m for m in lines if m.startswith("fallback (unauthenticated)")]
     assert onsets == ["fallback (unauthenticated): backward, retreat 1 of at most 4 (0.40 of 2.00 rad)"], lines
-    faults = [r for r in caplog.records if r.getMessage().startswith("FAULT latched")]
-    assert len(faults) == 1 and faults[0].levelno == logging.ERROR
-    assert "(exhausted)" in faults[0].getMessage() and "after 4 retreats" in faults[0].getMessage()
+    # The latched fault's line is the agent's (EdgeAgent._act), with its message: not a second one here.
+    assert not any("fault" in m for m in lines if not m.startswith("fallback")), lines
     assert any(m.startswith("mode idle -> autonomous") for m in lines), lines
 
 

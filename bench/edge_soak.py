@@ -49,6 +49,7 @@ from services.config import ZenohConfig  # noqa: E402
 from services.domain import ControlCommand, Stage  # noqa: E402
 from services.operator import CartLink  # noqa: E402
 from services.processes import ProcessGroup, free_port, wait_port  # noqa: E402
+from services.signing import throwaway_keys  # noqa: E402
 from services.wire import PB_TO_REASON, STAGE_TO_PB, is_model_step  # noqa: E402
 from services.zenoh_session import open_session  # noqa: E402
 from sim.success import stage_succeeded  # noqa: E402
@@ -183,8 +184,13 @@ def soak(
     with ProcessGroup(logs) as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(port, 30, router)
-        server = procs.start("server", ["serve", "--connect", endpoint, "--server-id", f"soak-{uuid.uuid4().hex[:6]}"])
+        # The product path with throwaway keys: the server signs every decision, the edge verifies.
+        server_id = f"soak-{uuid.uuid4().hex[:6]}"
+        server_keys = throwaway_keys(out / "soak-keys", [server_id])
+        signing_key = f"signing_key={out / 'soak-keys' / f'server-{server_id}-decision-key.pem'}"
+        server = procs.start("server", ["serve", "--connect", endpoint, "--server-id", server_id, "--set", signing_key])
         edge_args = ["edge", "--sim", "--sim-seed", str(seed), "--connect", endpoint]
+        edge_args += ["--set", f"trust.server_keys_file={server_keys}"]
         edge_args += ["--step-hz", str(step_hz), "--deadline", str(deadline), "--metrics-port", "0"]
         edge_args += [
             "--set",

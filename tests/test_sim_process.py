@@ -26,9 +26,12 @@ from services.operator import CartLink
 from services.processes import ProcessGroup, free_port
 from services.wire import is_model_step
 from services.zenoh_session import client_config, open_session
+from tests.trust import server_keys_file, signing_args
 from tests.waiting import process_alive, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(180)]
+
+SERVER = f"sim-proc-{uuid.uuid4().hex[:6]}"  # signs with tests.trust.SERVER_KEY; the edges pin it
 
 
 @dataclass
@@ -88,7 +91,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, zenoh
     with ProcessGroup(logs) as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(port, 30, router)
-        procs.start("server", ["serve", "--connect", endpoint, "--server-id", f"sim-proc-{uuid.uuid4().hex[:6]}"])
+        procs.start("server", ["serve", "--connect", endpoint, "--server-id", SERVER, *signing_args()])
         session = open_session(client_config(port))
         try:
             yield endpoint, session
@@ -118,6 +121,7 @@ def sim_cart(stack: tuple[str, zenoh.Session], tmp_path: Path) -> Iterator[SimCa
                 "--deadline", "0.15", "--metrics-port", str(metrics_port),
                 "--set", f"recorder.directory={tmp_path / 'recordings'}", *SIM_CAN_ARGS,
                 "--set", "camera.max_frame_age_s=0.5",
+                "--set", f"trust.server_keys_file={server_keys_file([SERVER])}",  # the server signs, as deployed
             ],
         )  # fmt: skip
         try:

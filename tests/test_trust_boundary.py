@@ -306,7 +306,7 @@ def test_a_rogue_queryable_declared_first_moves_nothing_and_is_named_in_the_log(
 
 def test_verification_off_is_announced_loudly(router_port: int, caplog: pytest.LogCaptureFixture) -> None:
     """The one way to accept unsigned decisions: an explicit setting, said at start in the log and the metric."""
-    from apps.edge import SimOptions, build_edge
+    from apps.edge import build_edge
 
     config: EdgeConfig = load(
         None,
@@ -315,16 +315,18 @@ def test_verification_off_is_announced_loudly(router_port: int, caplog: pytest.L
             "trust.verify_decisions": False,
             "zenoh.mode": "client",
             "zenoh.connect": [f"tcp/127.0.0.1:{router_port}"],
+            "can.interface": "virtual",
             "can.channel": f"trust-{os.urandom(4).hex()}",
             "metrics_port": 0,
             "recorder.enabled": False,
             "can.heartbeat_period_s": 0.1,
             "can.sdo_timeout_s": 1.0,
-            "camera.max_frame_age_s": 0.5,
         },
     )
+    drives = SimulatedCart(config.can)
+    drives.start()
     session = open_session(config.zenoh)
-    process = build_edge(config, session, SimOptions(seed=3))
+    process = build_edge(config, session, camera=StaticCamera())
     try:
         with caplog.at_level(logging.WARNING):
             process.agent.start()
@@ -333,6 +335,7 @@ def test_verification_off_is_announced_loudly(router_port: int, caplog: pytest.L
     finally:
         process.close()
         session.close()
+        drives.stop()
 
 
 # ----------------------------------------------------------------------------- the server's front door

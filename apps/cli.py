@@ -458,9 +458,12 @@ def model_init_tiny(
 
 @model_app.command("pack")
 def model_pack(
-    src: Annotated[Path | None, typer.Argument(help="Checkpoint or LoRA adapter directory (none for reference).")],
     name: Annotated[str, typer.Option(help="Model name, e.g. bilivla.")],
     version: Annotated[str, typer.Option(help="Version, e.g. 1.2.")],
+    # Not required: a reference version has no files (`--backend reference`).
+    src: Annotated[
+        Path | None, typer.Argument(help="Checkpoint or LoRA adapter directory (none for reference).")
+    ] = None,
     registry: Annotated[Path, typer.Option(help="Registry root directory.")] = Path("models"),
     backend: Annotated[str, typer.Option(help="qwen-vl or reference.")] = "qwen-vl",
     base: Annotated[Path | None, typer.Option(help="Base checkpoint of an adapter (stays where it is).")] = None,

@@ -371,10 +371,11 @@ def control(
     except ValueError as exc:
         raise typer.BadParameter(f"unknown command {command!r}: enable, pause, resume, estop or reset") from exc
     with _cart_link(connect, cart_id) as link:
-        before = link.state
         link.send_control(cmd, reason)
-        # The edge publishes its state after every command it handles: wait for the one after ours.
-        state = link.wait_for(lambda s: s is not before, 2.0)
+        # The edge also publishes its state periodically: the first state after ours may predate its
+        # handling (seen on a loaded host: "enable sent; mode idle" while it was being enabled). Wait for
+        # the mode the command leads to; a refused command or a fallback shows as the mode seen at 2 s.
+        state = link.wait_for(lambda s: PB_TO_MODE.get(s.mode) is cmd.leads_to, 2.0) or link.state
         mode = PB_TO_MODE[state.mode].value if state is not None and state.mode in PB_TO_MODE else "unknown"
         typer.echo(f"{cart_id}: {cmd.value} sent; mode {mode}")
 

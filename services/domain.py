@@ -188,6 +188,17 @@ class ControlCommand(enum.StrEnum):
     ESTOP = "estop"
     RESET = "reset"
 
+    @property
+    def leads_to(self) -> Mode:
+        """The mode the supervisor is in once it has carried the command out (when it is not refused)."""
+        return {
+            ControlCommand.ENABLE: Mode.AUTONOMOUS,
+            ControlCommand.PAUSE: Mode.PAUSED,
+            ControlCommand.RESUME: Mode.AUTONOMOUS,
+            ControlCommand.ESTOP: Mode.ESTOP,
+            ControlCommand.RESET: Mode.IDLE,
+        }[self]
+
 
 @dataclass(frozen=True, slots=True)
 class Box:

@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
 
-.PHONY: setup demo test test-slow lint bench soak proto clean images images-check lock lock-check
+.PHONY: setup demo test test-slow lint bench soak proto clean images images-check lock lock-check deploy-check
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -45,6 +45,12 @@ lock: setup
 ## The committed locks are what scripts/lock-requirements makes today (needs PyPI).
 lock-check: setup
 	$(PY) -m pytest -q tests/test_image_locks.py -k the_lock_is_what_the_script_makes
+
+## docs/deploy.md's runbook on two hosts: network namespaces cart and gpu running what deploy/*/compose.yaml
+## run (root; ~2 min; not part of make test). Logs of the last runs in artifacts/deploy-check/.
+deploy-check: setup
+	@scripts/install-alertmanager.sh
+	HF_HUB_OFFLINE=1 $(PY) -m pytest -q -s -m deploy tests/deploy
 
 ## Latency benchmarks against their targets; prints numbers and writes artifacts/bench/*.json.
 ## SOAK_S: the 30 Hz soak's stepping time (the issue's target: 600 s on an otherwise idle machine).

@@ -12,20 +12,9 @@ set -euo pipefail
 have() { command -v "$1" >/dev/null 2>&1 || [ -x "/usr/bin/$1" ]; }
 
 if ! have prometheus || ! have promtool; then
-    if ! command -v apt-get >/dev/null 2>&1; then
-        echo "error: prometheus and promtool are missing and this is not a Debian-like system: install Prometheus ≥ 2.42 so both are on PATH" >&2
-        exit 1
-    fi
-    if [ "$(id -u)" -ne 0 ] && ! command -v sudo >/dev/null 2>&1; then
-        echo "error: prometheus/promtool are missing and this user cannot apt-get install them: ask for 'apt-get install -y prometheus'" >&2
-        exit 1
-    fi
-    SUDO=""
-    [ "$(id -u)" -ne 0 ] && SUDO="sudo"
-    echo "installing Debian's prometheus (prometheus + promtool) …"
-    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get update -qq -o DPkg::Lock::Timeout=300
-    # --no-install-recommends: not prometheus-node-exporter, which the tests do not need.
-    $SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -o DPkg::Lock::Timeout=300 --no-install-recommends prometheus >/dev/null
+    # shellcheck source=scripts/lib/debian-package.sh
+    . "$(dirname "$0")/lib/debian-package.sh"
+    debian_install "prometheus and promtool are missing (Prometheus ≥ 2.42)" prometheus
 fi
 
 PROMETHEUS="$(command -v prometheus || echo /usr/bin/prometheus)"

@@ -75,6 +75,8 @@ def remove_namespace(netns: str) -> None:
             os.kill(int(pid), signal.SIGKILL)
     subprocess.run(["ip", "netns", "del", netns], capture_output=True, timeout=30)
     shutil.rmtree(NETNS_ETC / netns, ignore_errors=True)
+    with contextlib.suppress(OSError):
+        NETNS_ETC.rmdir()  # only when empty: another run may be using it
 
 
 def _alive(pid: int) -> bool:
@@ -150,8 +152,6 @@ def two_hosts() -> Iterator[TwoHosts]:
     finally:
         for netns in made:
             remove_namespace(netns)
-        with contextlib.suppress(OSError):
-            NETNS_ETC.rmdir()  # only when empty: another run may be using it
         # The pair went with its namespaces; wait until the kernel has let the names go.
         end = time.monotonic() + 5
         while any(n in namespaces() for n in made) and time.monotonic() < end:

@@ -58,18 +58,16 @@ PROGRAMS: dict[str, list[str]] = {
 }
 IMAGE_PATHS = {"/opt/bilivla": VENV_BIN.parent}  # the images' virtual environment
 # The phantom renders and the simulated drives watch the master's heartbeat inside the edge's process,
-# which here shares two cores with both hosts' processes and other work on the machine (load 10–20):
-# there a frame 213 ms old latched "camera stale" under the cart's 200 ms (as in tests/sim_harness.py),
-# and the demo's 100 ms heartbeat (quick stop after 300 ms of silence) was missed 16 and 24 times in
-# runs of 100 s while the cart was idle, latching drive faults. A cart's own drives watch the heartbeat
-# in firmware; its config (deploy/cart.example.toml, 50 ms) is not changed.
-# The phantom costs 25–45 ms a frame on a loaded core, so at the cart's 30 FPS it would take a core of
-# its own; 10 FPS is still five frames per decision at 2 Hz (a frame 750 ms old was seen at 30 FPS).
+# which here shares two cores with both hosts' processes and other work on the machine. Measured in
+# runs of this check (December 2026): a frame 213 ms old latched "camera stale" under the cart's 200 ms
+# at load 11 (tests/sim_harness.py found the same); the demo's 100 ms heartbeat (quick stop after
+# 300 ms of silence) was missed 16 and 24 times in 100 s with the cart idle at load 10-17, latching
+# drive faults (CPU pressure 95 % in /proc/pressure/cpu). Hence a 500 ms frame age, a 250 ms heartbeat
+# and the edge at a higher CPU weight (it would have its cart's cores to itself). Not solved: at load
+# 14-30 the edge still stalled 584-923 ms (camera stale) or 750 ms (heartbeat) in most runs; the check
+# passed at load 9 and 12. A cart's own drives watch the heartbeat in firmware; deploy/cart.example.toml
+# (50 ms, 200 ms) is not changed.
 SIM_LOAD_ARGS = ["--set", "camera.max_frame_age_s=0.5", "--set", "can.heartbeat_period_s=0.25"]
-SIM_LOAD_ARGS += ["--set", "camera.fps=10"]
-# The same cause (CPU pressure 95 % in /proc/pressure/cpu during those runs): the edge alone runs at a
-# higher CPU weight, as it would have its cart's cores to itself. Still 4 misses of 750 ms in a run
-# without it at load 20.
 NICE = {"edge": -10}
 EXTRA_ARGS: dict[str, tuple[list[str], str]] = {
     "edge": (

@@ -8,7 +8,7 @@ and they are the only place that says it (docs/deploy.md §12 lists them):
 * ``IMAGES``: the program that stands for an image's entry point;
 * ``PROGRAMS``: a program a health check calls that this machine lacks;
 * ``IMAGE_PATHS``: a path inside an image and where it is here;
-* ``EXTRA_ARGS``, ``SIM_LOAD_ARGS``, ``NICE``: what the edge gets on top of its command, and why;
+* ``EXTRA_ARGS``, ``SIM_LOAD_ARGS``: what the edge gets on top of its command, and why;
 * ``NOT_RUN``: services of the compose files not started here, and why;
 * ``prometheus_changes``: the two changes docs/deploy.md tells an engineer to make to
   deploy/prometheus/prometheus.yml for this deployment (a second server, an Alertmanager);
@@ -57,18 +57,14 @@ PROGRAMS: dict[str, list[str]] = {
     "nc": ["bash", "-c", 'exec 3<>"/dev/tcp/$2/$3"', "nc"],
 }
 IMAGE_PATHS = {"/opt/bilivla": VENV_BIN.parent}  # the images' virtual environment
-# The phantom renders and the simulated drives watch the master's heartbeat inside the edge's process,
-# which here shares two cores with both hosts' processes and other work on the machine. Measured in
-# runs of this check (December 2026): a frame 213 ms old latched "camera stale" under the cart's 200 ms
-# at load 11 (tests/sim_harness.py found the same); the demo's 100 ms heartbeat (quick stop after
-# 300 ms of silence) was missed 16 and 24 times in 100 s with the cart idle at load 10-17, latching
-# drive faults (CPU pressure 95 % in /proc/pressure/cpu). Hence a 500 ms frame age, a 250 ms heartbeat
-# and the edge at a higher CPU weight (it would have its cart's cores to itself). Not solved: at load
-# 14-30 the edge still stalled 584-923 ms (camera stale) or 750 ms (heartbeat) in most runs; the check
-# passed at load 9 and 12. A cart's own drives watch the heartbeat in firmware; deploy/cart.example.toml
-# (50 ms, 200 ms) is not changed.
-SIM_LOAD_ARGS = ["--set", "camera.max_frame_age_s=0.5", "--set", "can.heartbeat_period_s=0.25"]
-NICE = {"edge": -10}
+# The phantom renders inside the edge's process, which here shares two cores with both hosts' processes
+# and other work on the machine: a frame 213 ms old latched "camera stale" under the cart's 200 ms at
+# load 11 (tests/sim_harness.py found the same). Not solved: since the edge's threads run under
+# SCHED_FIFO (services/realtime.py) the heartbeat stalls seen before are gone (none at load 8-11), but
+# frames 1061 ms old still latched "camera stale" at load 10 while the cart moved (the phantom renders
+# only when the pose changes), so on a busy machine the check can fail there. A cart's camera is a
+# capture device; deploy/cart.example.toml is not changed.
+SIM_LOAD_ARGS = ["--set", "camera.max_frame_age_s=0.5"]
 EXTRA_ARGS: dict[str, tuple[list[str], str]] = {
     "edge": (
         ["--sim", "--set", "can.interface=virtual", *SIM_CAN_ARGS, *SIM_LOAD_ARGS],
@@ -231,9 +227,8 @@ class Deployment:
     def start(self, service: Service, healthy_within_s: float = 90.0) -> None:
         service.log.parent.mkdir(parents=True, exist_ok=True)
         service._out = open(service.log, "ab")  # noqa: SIM115 - closed in stop()
-        nice = ["nice", "-n", str(NICE[service.name])] if service.name in NICE else []
         service.process = subprocess.Popen(
-            [*service.host.exec_prefix(), *nice, *service.argv],
+            [*service.host.exec_prefix(), *service.argv],
             env=service.env,
             cwd=self.run_dir,
             stdout=service._out,

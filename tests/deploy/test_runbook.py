@@ -328,6 +328,10 @@ def kill_a_server(book: Runbook) -> dict[str, float]:
     assert lost <= 1, f"{lost} decisions lost to the kill"
     assert not book.edge().get(("bilivla_edge_discarded_replies_total", (("reason", "stale"),)))
     book.wait(lambda: killed not in book.console()["servers"], 15, f"the console to see {killed} gone")
+    # §9: the on-call engineer talks to the operator, who pauses while the alert is looked at (and the
+    # phantom does not spend the stage's wall-contact budget meanwhile).
+    paused = book.bilivla("operator-cli", "control", "pause", "--cart-id", CART).stdout
+    assert "mode paused" in paused, paused
     # The alert: pending from the first failed scrape, firing after `for:`, then sent to Alertmanager.
     rules = yaml.safe_load((DEPLOY / "prometheus" / "rules.yml").read_text())
     (rule,) = [r for g in rules["groups"] for r in g["rules"] if r.get("alert") == "BiliVLAServerDown"]
@@ -345,6 +349,8 @@ def kill_a_server(book: Runbook) -> dict[str, float]:
     alert_s = time.monotonic() - killed_at
     assert hold_s <= alert_s <= bound_s, f"alert after {alert_s:.1f} s, expected within {hold_s:.0f}–{bound_s:.0f} s"
     assert not [a for a in book.alerts("BiliVLAServerDown") if a["labels"].get("server") == survivor]
+    resumed = book.bilivla("operator-cli", "control", "resume", "--cart-id", CART).stdout
+    assert "mode autonomous" in resumed or "mode fallback" in resumed, resumed
     return {"moved_s": moved_s, "alert_s": alert_s, "alert_bound_s": bound_s, "lost_decisions": lost}
 
 

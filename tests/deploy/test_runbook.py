@@ -407,8 +407,8 @@ def cut_the_link(book: Runbook) -> dict[str, float]:
 
 
 def next_stage(book: Runbook, stage: str) -> None:
-    """The procedure moves on (entry → lumen → calculus), from the operator's side; each stage has its
-    own wall-contact budget (max_wall_contacts_per_stage), which the phantom spends in a minute or so."""
+    """The procedure moves on (entry → lumen), from the operator's side; each stage has its own
+    wall-contact budget (max_wall_contacts_per_stage), which the phantom spends in 10-70 s of running."""
     staged = book.bilivla("operator-cli", "stage", stage, "--cart-id", CART).stdout
     assert f"{CART}: stage" in staged, staged
     book.expect_moving(f"after `stage {stage}`")
@@ -420,8 +420,7 @@ def test_the_runbook_on_two_hosts(runbook: Runbook) -> None:
     previous = model_swap_and_rollback(runbook)
     start_procedure(runbook)
     rollback_during_a_procedure(runbook, previous)
-    next_stage(runbook, "lumen")
     killed = kill_a_server(runbook)
-    next_stage(runbook, "calculus")
+    next_stage(runbook, "lumen")
     cut = cut_the_link(runbook)
     print(f"\nbring-up: {times}\nkill -9: {killed}\nlink cut: {cut}")

@@ -106,6 +106,10 @@ class Simulator:
         args = ["sim", *self.options.argv(), "--cart-id", self.config.cart_id, "--ring", self.ring]
         args += ["--fps", str(camera.fps), "--width", str(camera.width), "--height", str(camera.height)]
         args += ["--can-channel", self.config.can.channel, "--can-port", str(self.port)]
+        if zconf.tls.root_ca_certificate:
+            # An mTLS network (the deployment) has no identity for the simulator: its ground truth stays
+            # in its own peer session (scouting off) instead of failing to join (seen in make deploy-check).
+            return [*args, "--parent-pid", str(os.getpid()), "--mode", "peer"]
         args += ["--parent-pid", str(os.getpid()), "--mode", zconf.mode if zconf.mode != "router" else "peer"]
         return args + [arg for endpoint in zconf.connect for arg in ("--connect", endpoint)]
 

@@ -369,12 +369,18 @@ def cut_the_link(book: Runbook) -> dict[str, float]:
     try:
         fallback_s = book.wait(lambda: book.fallbacks("deadline_miss") + book.fallbacks("no_server") > misses,
                                LINK_CUT_S, "a fallback during the cut")  # fmt: skip
+        at_fallback = book.actions()
         time.sleep(max(0.0, LINK_CUT_S - (time.monotonic() - cut_at)))
     finally:
         book.hosts.link(up=True)
     during = book.actions()
+    # Before the first miss, the decision in flight when the link went down may still execute (it was
+    # answered in time for its own request); from the first miss on, only retreats.
+    in_flight = {a: n - actions.get(a, 0) for a, n in at_fallback.items() if n != actions.get(a, 0) and a != "backward"}
+    assert sum(in_flight.values()) <= 1, f"before the first miss the cart executed {in_flight}"
+    after = {a: n - at_fallback.get(a, 0) for a, n in during.items() if n != at_fallback.get(a, 0)}
+    assert set(after) <= {"backward"}, f"after the first miss the cart executed {after}"
     moved = {a: n - actions.get(a, 0) for a, n in during.items() if n != actions.get(a, 0)}
-    assert set(moved) <= {"backward"}, f"during the cut the cart executed {moved}"
     max_steps = int(re.search(r"max_fallback_steps = (\d+)", (DEPLOY / "cart.example.toml").read_text()).group(1))  # type: ignore[union-attr]
     assert moved.get("backward", 0) <= max_steps
     after_cut = book.mode()

@@ -57,8 +57,10 @@ def certificate_table() -> dict[str, list[str]]:
         match = re.fullmatch(r"\| (cart|GPU box|admin workstation) \| (.+) \|", line.strip())
         if match:
             names = []
-            for pair, single in re.findall(r"`([\w.-]+)\.pem`/`-key\.pem`|`([\w.-]+\.pem)`", match.group(2)):
-                names += [f"{pair}.pem", f"{pair}-key.pem"] if pair else [single]
+            for entry in match.group(2).split(", "):  # `x.pem`/`-key.pem`/`-decision-key.pem`, or `file`
+                first, *suffixes = re.findall(r"`([^`]+)`", entry)
+                stem = first.removesuffix(".pem")
+                names += [first, *(f"{stem}{suffix}" for suffix in suffixes)]
             out[match.group(1)] = names
     assert set(out) == {"cart", "GPU box", "admin workstation"}, "docs/deploy.md §3 lost its table"
     return out

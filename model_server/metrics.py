@@ -7,6 +7,9 @@ from prometheus_client import CollectorRegistry, Counter, Histogram, Info
 from services.metrics import latency_buckets
 
 
+# The model operations that change something (ModelOp names, lower case), counted from the start.
+MODEL_OPERATIONS = ("load", "activate", "rollback", "unload", "shadow")
+
 class ServerMetrics:
     """The model server's metrics, named after vLLM's (``vllm:e2e_request_latency_seconds`` →
     ``bilivla_server_e2e_request_latency_seconds`` …) so dashboards built for vLLM read the same way."""
@@ -75,3 +78,6 @@ class ServerMetrics:
             ["operation", "outcome"],
             registry=registry,
         )
+        for operation in MODEL_OPERATIONS:  # series at 0 from the start, as above
+            for outcome in ("ok", "refused"):
+                self.model_operations.labels(operation=operation, outcome=outcome)

@@ -181,7 +181,7 @@ def test_inference_needs_tls_and_the_token(tls_server: TlsServer, caplog: pytest
 
     with httpx.Client(verify=tls_server.verify()) as http:
         client = OpenAI(base_url=f"{tls_server.url}/v1", api_key=API, max_retries=0, http_client=http)
-        assert [m.id for m in client.models.list().data] == ["reference-detector"]
+        assert [m.id for m in client.models.list().data] == ["reference-detector/1"]  # name/version
         body = _chat_body()
         completion = client.chat.completions.create(
             model=str(body["model"]),

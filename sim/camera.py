@@ -58,6 +58,7 @@ class SimCamera(CameraSource):
         self.pose_tolerance_rad = pose_tolerance_rad
         self._rng = np.random.default_rng(seed)
         self._noise: list[tuple[np.ndarray, np.ndarray]] = []
+        self._noise_at = 0
         self._cached: np.ndarray | None = None
         self._rendered_at: Joints | None = None
         self._truth: GroundTruth | None = None
@@ -94,7 +95,8 @@ class SimCamera(CameraSource):
             return self._joints if self._joints is not None else Joints()
 
     def _open(self) -> None:
-        # A small bank of noise frames, cycled at random: fresh-looking noise for two saturating adds.
+        # A small bank of noise frames, cycled at random but never the same twice in a row: fresh-looking
+        # noise for two saturating adds.
         for _ in range(8):
             noise = self._rng.normal(0.0, self.noise_sigma, (self.height, self.width, 3))
             self._noise.append((np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8)))
@@ -109,7 +111,8 @@ class SimCamera(CameraSource):
         if rendered is None or _moved(joints, rendered, self.pose_tolerance_rad):
             self._render(joints)
         assert self._cached is not None
-        plus, minus = self._noise[int(self._rng.integers(len(self._noise)))]
+        self._noise_at = (self._noise_at + 1 + int(self._rng.integers(len(self._noise) - 1))) % len(self._noise)
+        plus, minus = self._noise[self._noise_at]
         return cv2.subtract(cv2.add(self._cached, plus), minus)
 
     def _render(self, joints: Joints) -> None:

@@ -275,9 +275,8 @@ def test_sim_camera_renders_only_when_the_drives_move() -> None:
         truth = camera.truth
         assert truth is not None and truth.box(Target.PAPILLA) is not None
         assert camera.pose() == joints[0]
-        time.sleep(0.05)
-        second = camera.read_latest(max_age_s=1.0)
-        assert second.index > first.index
+        first, second = _consecutive_frames(camera)
+        assert camera.renders == 1
         assert not np.array_equal(first.image, second.image), "fresh sensor noise on every frame"
         assert np.abs(first.image.astype(int) - second.image.astype(int)).mean() < 4.0
         joints[0] = apply(joints[0], Action.FORWARD)
@@ -304,6 +303,19 @@ def test_sim_camera_is_homed_at_origin_and_registers_as_sim() -> None:
         assert camera.truth == ph.observe(origin).truth, "drives at zero render the homed start pose"
     finally:
         camera.stop()
+
+
+def _consecutive_frames(camera: SimCamera, timeout_s: float = 5.0) -> tuple[Frame, Frame]:
+    """Two frames the camera emitted one after the other (polled faster than its frame period)."""
+    deadline = time.monotonic() + timeout_s
+    previous = camera.read_latest(max_age_s=1.0)
+    while time.monotonic() < deadline:
+        frame = camera.read_latest(max_age_s=1.0)
+        if frame.index == previous.index + 1:
+            return previous, frame
+        previous = frame
+        time.sleep(0.0005)
+    raise AssertionError(f"no two consecutive frames within {timeout_s} s")
 
 
 def _wait_frame(camera: SimCamera, min_index: int = 0, timeout_s: float = 5.0) -> Frame:

@@ -573,13 +573,19 @@ def test_a_self_stop_in_autonomy_latches_drive_fault_counted_logged_and_shown(
         roller.stop_input()
         (stopped,) = roller.entered(PowerState.QUICK_STOP_ACTIVE)[-1:]
         sim_edge.wait(lambda: sim_edge.mode == "fault", 5, "the latched fault")
+        latched = time.monotonic()
         time.sleep(3 * 0.2)  # more steps are due: nothing may move
     finally:
         server.close()
     state = sim_edge.agent.supervisor.state
     assert state.last_reason is not None and state.last_reason.value == "drive_fault"
     assert state.fault == f"drive fault: {SELF_STOP_MESSAGE}"
-    assert not [r for r in sim_edge.cart.setpoint_log if r.received_mono > stopped]
+    # The stop input is asynchronous to the edge: a step's set-points already on the bus when drive 3 stopped
+    # may still reach the other drives (one each, before the master can have read drive 3's statusword).
+    # Drive 3 takes none, and nothing is taken once the fault is latched.
+    after = [r for r in sim_edge.cart.setpoint_log if r.received_mono > stopped]
+    assert not [r for r in after if r.node_id == 3 or r.received_mono > latched], after
+    assert len({r.node_id for r in after}) == len(after) <= 3, after
     assert all(not d.entered(PowerState.OPERATION_ENABLED, stopped) for d in sim_edge.cart.drives.values())
     assert _sample(sim_edge, "bilivla_edge_drive_faults_total", node="3", kind="state") == 1
     assert _sample(sim_edge, "bilivla_edge_fallback_total", reason="drive_fault") >= 1

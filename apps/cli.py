@@ -200,6 +200,12 @@ def edge(
     sim_start_seed: Annotated[
         int | None, typer.Option("--sim-start-seed", help="--sim: seed of that start pose (default: --sim-seed).")
     ] = None,
+    sim_difficulty: Annotated[
+        str,
+        typer.Option(
+            "--sim-difficulty", help="--sim: phantom difficulty preset (easy, default, hard; sim.difficulty)."
+        ),
+    ] = "default",
     cart_id: Annotated[str | None, typer.Option("--cart-id", help="This cart's id.")] = None,
     connect: ConnectOpt = None,
     mode: Annotated[str | None, typer.Option(help="Zenoh mode: peer, client or router.")] = None,
@@ -217,11 +223,11 @@ def edge(
     simulated: SimOptions | None = None
     if sim:
         try:
-            simulated = SimOptions(sim_seed, Stage.parse(sim_start), sim_start_seed)
+            simulated = SimOptions(sim_seed, Stage.parse(sim_start), sim_start_seed, sim_difficulty)
         except ValueError as exc:
             raise typer.BadParameter(str(exc), param_hint="--sim-start") from exc
-    elif sim_start != "entry" or sim_start_seed is not None:
-        typer.echo("error: --sim-start and --sim-start-seed need --sim", err=True)
+    elif sim_start != "entry" or sim_start_seed is not None or sim_difficulty != "default":
+        typer.echo("error: --sim-start, --sim-start-seed and --sim-difficulty need --sim", err=True)
         raise typer.Exit(2)
     direct = {"cart_id": cart_id, "step_hz": step_hz, "decision_deadline_s": deadline, "metrics_port": metrics_port}
     conf: EdgeConfig = _load(config, EdgeConfig, set_, **direct, **_zenoh_overrides(mode, connect))
@@ -243,6 +249,9 @@ def sim_command(
     start_seed: Annotated[
         int | None, typer.Option("--start-seed", help="Seed of that start pose (default: --seed).")
     ] = None,
+    difficulty: Annotated[
+        str, typer.Option("--difficulty", help="Phantom difficulty preset (easy, default, hard; sim.difficulty).")
+    ] = "default",
     ring: Annotated[str, typer.Option("--ring", help="Shared-memory frame ring to render into.")] = "bilivla-sim",
     fps: Annotated[float, typer.Option("--fps", help="Camera rate, frames per second.")] = 30.0,
     width: Annotated[int, typer.Option("--width", help="Frame width, pixels.")] = 640,
@@ -268,6 +277,12 @@ def sim_command(
         task = Stage.parse(start)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--start") from exc
+    from sim.difficulty import preset
+
+    try:
+        preset(difficulty)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--difficulty") from exc
     zconf = cfg.ZenohConfig(mode=mode or ("client" if connect else "peer"), connect=list(connect or []))
     try:
         zconf.validate()
@@ -275,9 +290,9 @@ def sim_command(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc
     settings = SimSettings(
-        cart_id=cart_id, seed=seed, start=task, start_seed=start_seed, ring=ring, fps=fps, width=width,
-        height=height, can_channel=can_channel, gateway_host=can_host, gateway_port=can_port, zenoh=zconf,
-        parent_pid=parent_pid,
+        cart_id=cart_id, seed=seed, start=task, start_seed=start_seed, difficulty=difficulty, ring=ring, fps=fps,
+        width=width, height=height, can_channel=can_channel, gateway_host=can_host, gateway_port=can_port,
+        zenoh=zconf, parent_pid=parent_pid,
     )  # fmt: skip
     try:
         run_sim(settings, _stop_event())
@@ -414,19 +429,44 @@ else:
 @app.command()
 def demo(
     seed: Annotated[int, typer.Option(help="Simulator seed.")] = 7,
+    difficulty: Annotated[
+        str, typer.Option(help="Phantom difficulty preset (easy, default, hard): the reference succeeds on easy.")
+    ] = "easy",
     step_hz: Annotated[float, typer.Option("--step-hz", help="Decision rate, Hz (the paper runs at 2 Hz).")] = 4.0,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step budget per stage (the paper: 50).")] = 50,
     out: Annotated[Path, typer.Option(help="Folder for the annotated GIF and the JSON summary.")] = Path(
         "artifacts/demo"
     ),
+    router_port: Annotated[
+        int, typer.Option("--router-port", help="Router port on 127.0.0.1 (0: a free one; refused if taken).")
+    ] = 0,
+    http_port: Annotated[int, typer.Option("--http-port", help="Model server's HTTP API port (0: off).")] = 0,
+    cart_id: Annotated[str, typer.Option("--cart-id", help="The simulated cart's id.")] = "demo-cart",
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
     """The closed loop on the simulated phantom: router, server and edge as processes, three ERCP stages."""
     _setup_logging(verbose)
     from apps.demo import DemoOptions, format_report, run_demo
+    from sim.difficulty import preset
 
-    report = run_demo(DemoOptions(seed=seed, step_hz=step_hz, max_steps=max_steps, out=out, quiet=as_json))
+    try:
+        preset(difficulty)
+        options = DemoOptions(
+            seed=seed,
+            step_hz=step_hz,
+            max_steps=max_steps,
+            out=out,
+            quiet=as_json,
+            difficulty=difficulty,
+            router_port=router_port,
+            http_port=http_port,
+            cart_id=cart_id,
+        )
+        report = run_demo(options)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
     if as_json:
         typer.echo(json.dumps(report, indent=2))
     else:

@@ -1,7 +1,9 @@
 """``bilivla demo``: the whole system on one machine, driven like an operator would drive it.
 
 A Zenoh router, the model server (reference backend) and the edge agent on the simulated phantom
-start as separate processes on loopback. The demo then acts as the operator: it instructs entry
+(the ``easy`` difficulty by default, on which the reference backend succeeds: sim.difficulty) start as
+separate processes on loopback, on a free router port unless one is given (so demos and evaluations
+can run side by side). The demo then acts as the operator: it instructs entry
 navigation, enables autonomy, and moves on to lumen traversal and calculus localisation as each stage
 succeeds (judged on the simulator's ground truth, the paper's criteria) or runs out of steps. It
 prints a summary per stage and writes an annotated GIF with the paper's Fig. 5 overlays.
@@ -25,7 +27,7 @@ from services import keys
 from services.config import ZenohConfig
 from services.domain import ControlCommand, Stage
 from services.operator import CartLink
-from services.processes import ProcessGroup, free_port, wait_port
+from services.processes import ProcessGroup, port_or_free, wait_port
 from services.signing import throwaway_keys
 from services.stats import percentile
 from services.wire import (
@@ -56,6 +58,12 @@ class DemoOptions:
     out: Path = Path("artifacts/demo")
     quiet: bool = False
     gif: bool = True
+    # Phantom difficulty preset (sim.difficulty); the reference backend succeeds on "easy".
+    difficulty: str = "easy"
+    # Router port on 127.0.0.1 (0: a free one) and the model server's HTTP port (0: off).
+    router_port: int = 0
+    http_port: int = 0
+    cart_id: str = CART
     # Extra arguments for the edge process (tests use this to inject faults).
     edge_args: list[str] = field(default_factory=list)
 
@@ -76,16 +84,16 @@ SIM_CAMERA_ARGS = ["--set", "camera.max_frame_age_s=0.5"]
 class _Watcher:
     """Collects ExecutedDecisions, ground truth and preview frames from the running cart."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, cart_id: str = CART) -> None:
         self.lock = threading.Condition()
         self.executed: list[pb.ExecutedDecision] = []
         self.truth: dict[int, pb.SimTruth] = {}
         self.latest_truth: pb.SimTruth | None = None
         self.frames: dict[int, bytes] = {}
         self._subs = [
-            session.declare_subscriber(keys.executed(CART), self._on_executed),
-            session.declare_subscriber(keys.sim_truth(CART), self._on_truth),
-            session.declare_subscriber(keys.camera(CART), self._on_frame),
+            session.declare_subscriber(keys.executed(cart_id), self._on_executed),
+            session.declare_subscriber(keys.sim_truth(cart_id), self._on_truth),
+            session.declare_subscriber(keys.camera(cart_id), self._on_frame),
         ]
 
     def _on_executed(self, sample: zenoh.Sample) -> None:
@@ -137,14 +145,16 @@ def _stage_summary(stage: Stage, executed: list[pb.ExecutedDecision], success: b
 def run_demo(options: DemoOptions) -> dict[str, Any]:
     """Run the three stages; returns the summary (``ok`` is True when every stage succeeded)."""
     options.out.mkdir(parents=True, exist_ok=True)
-    router_port = free_port()
+    router_port = port_or_free(options.router_port, "router")
     endpoint = f"tcp/127.0.0.1:{router_port}"
     deadline = min(0.25, 0.6 / options.step_hz)
     report: dict[str, Any] = {
         "seed": options.seed,
+        "difficulty": options.difficulty,
         "step_hz": options.step_hz,
         "deadline_s": deadline,
         "backend": "reference (classical baseline, not BiliVLA)",
+        "router": endpoint,
         "stages": [],
     }
     # The product path with throwaway keys: the server signs every decision and the edge verifies them.
@@ -153,9 +163,8 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
     with ProcessGroup(options.out / "logs") as procs:
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(router_port, 15.0, router)
-        procs.start(
-            "server", ["serve", "--connect", endpoint, "--server-id", SERVER, "--set", f"signing_key={signing_key}"]
-        )
+        serve = ["serve", "--connect", endpoint, "--server-id", SERVER, "--set", f"signing_key={signing_key}"]
+        procs.start("server", [*serve, "--http-port", str(options.http_port)] if options.http_port else serve)
         procs.start(
             "edge",
             [
@@ -163,8 +172,10 @@ def run_demo(options: DemoOptions) -> dict[str, Any]:
                 "--sim",
                 "--sim-seed",
                 str(options.seed),
+                "--sim-difficulty",
+                options.difficulty,
                 "--cart-id",
-                CART,
+                options.cart_id,
                 "--connect",
                 endpoint,
                 "--step-hz",
@@ -198,8 +209,8 @@ def _say(options: DemoOptions, text: str) -> None:
 
 
 def _operate(session: zenoh.Session, options: DemoOptions, report: dict[str, Any]) -> None:
-    link = CartLink(session, CART, operator_id="demo")
-    watcher = _Watcher(session)
+    link = CartLink(session, options.cart_id, operator_id="demo")
+    watcher = _Watcher(session, options.cart_id)
     servers: set[str] = set()
     alive = session.liveliness().declare_subscriber(
         keys.ALIVE_SERVERS,
@@ -214,7 +225,7 @@ def _operate(session: zenoh.Session, options: DemoOptions, report: dict[str, Any
             time.sleep(0.05)
         if not servers:
             raise RuntimeError("the model server did not come up: see artifacts/demo/logs/server.log")
-        _say(options, f"cart {CART} and server {', '.join(keys.last_segment(s) for s in servers)} are up")
+        _say(options, f"cart {options.cart_id} and server {', '.join(keys.last_segment(s) for s in servers)} are up")
         enabled = False
         for stage in STAGES:
             link.send_stage(stage)
@@ -318,7 +329,8 @@ def write_gif(path: Path, executed: list[pb.ExecutedDecision], frames: dict[int,
 
 def format_report(report: dict[str, Any]) -> str:
     lines = [
-        f"BiliVLA demo on the simulated phantom (seed {report['seed']}, {report['step_hz']} Hz, "
+        f"BiliVLA demo on the simulated phantom (seed {report['seed']}, {report.get('difficulty', 'easy')} "
+        f"difficulty, {report['step_hz']} Hz, "
         f"deadline {report['deadline_s'] * 1000:.0f} ms, backend {report['backend']})",
         "",
     ]

@@ -76,10 +76,12 @@ class SimOptions:
     start: Stage = Stage.ENTRY_NAVIGATION
     # Seed of that start pose; None: ``seed``.
     start_seed: int | None = None
+    # Phantom difficulty preset (sim.difficulty): easy, default (the evaluation's) or hard.
+    difficulty: str = "default"
 
     def argv(self) -> list[str]:
         """These options as ``bilivla sim`` arguments (a new phantom setting adds its option here)."""
-        args = ["--seed", str(self.seed), "--start", self.start.value]
+        args = ["--seed", str(self.seed), "--start", self.start.value, "--difficulty", self.difficulty]
         return args if self.start_seed is None else [*args, "--start-seed", str(self.start_seed)]
 
 

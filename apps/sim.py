@@ -14,14 +14,16 @@ cart and imports nothing of ``sim/``:
   evaluation only: the truth of every frame is kept (the last ``TRUTH_FRAMES``) and, for every
   ExecutedDecision the cart publishes, the truth of the frame that step was decided on
   (``ExecutedDecision.frame_id``; the newest frame for a command without one, e.g. a pause) goes out
-  with the step's ``seq``, so the demo and the evaluation pair truth and step as before.
+  with the step's ``seq``, so the demo and the evaluation pair truth and step as before; and, on
+  request (``SimFrameTruth``, ``bilivla/sim/<cart>/frame-truth``), the truth of one frame by its id,
+  for the evaluation's oracle.
 
 ``bilivla edge --sim`` starts this as its child (``apps.edge.Simulator``) with ``parent_pid`` set: when
 that edge is gone, however it went (SIGKILL included), this process stops within ``PARENT_POLL_S``.
 The gateway's port opens last, once the ring holds a frame and Zenoh is up: a caller waits for it.
 
-Other phantom settings (issue 17's difficulty, …) are added as fields of ``SimSettings`` and options of
-``bilivla sim``; ``apps.edge.SimOptions.argv`` passes them on.
+Phantom settings (the seed, the start, the difficulty preset of ``sim.difficulty``) are fields of
+``SimSettings`` and options of ``bilivla sim``; ``apps.edge.SimOptions.argv`` passes them on.
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ log = logging.getLogger("bilivla.sim")
 
 # Frames whose ground truth is kept for pairing (at 30 FPS: 10 s, far beyond any frame a step may use).
 TRUTH_FRAMES = 300
+# How far a capture time asked for may lie from a kept frame's stamp (frames are >= 10 ms apart).
+CAPTURE_MATCH_NS = 1_000_000
 # How often the simulator looks whether the edge that started it is still there.
 PARENT_POLL_S = 0.2
 # The drives' motion thread: 200 Hz rather than SimulatedCart's 1 kHz default (as bench/loop_latency.py
@@ -68,6 +72,8 @@ class SimSettings:
     start: Stage = Stage.ENTRY_NAVIGATION
     # Seed of that start pose; None: ``seed``.
     start_seed: int | None = None
+    # Phantom difficulty preset (sim.difficulty): easy, default (the evaluation's) or hard.
+    difficulty: str = "default"
     # Name of the shared-memory frame ring the phantom is rendered into.
     ring: str = "bilivla-sim"
     fps: float = 30.0
@@ -103,18 +109,37 @@ def truth_message(cart_id: str, seq: int, frame_id: int, truth: Any, joints: Joi
 
 
 class TruthLog:
-    """The ground truth and drive pose of the last ``size`` frames, by frame id (thread-safe)."""
+    """The ground truth and drive pose of the last ``size`` frames, by frame id, with each frame's
+    capture time as the ring stamped it (thread-safe)."""
 
     def __init__(self, size: int = TRUTH_FRAMES) -> None:
         self.size = size
         self._lock = threading.Lock()
         self._frames: OrderedDict[int, tuple[Any, Joints]] = OrderedDict()
+        self._captured: OrderedDict[int, int] = OrderedDict()  # frame id -> capture time, ns
 
-    def add(self, frame_id: int, truth: Any, joints: Joints) -> None:
+    def add(self, frame_id: int, truth: Any, joints: Joints, captured_ns: int = 0) -> None:
         with self._lock:
             self._frames[frame_id] = (truth, joints)
+            self._captured[frame_id] = captured_ns
             while len(self._frames) > self.size:
-                self._frames.popitem(last=False)
+                dropped, _ = self._frames.popitem(last=False)
+                self._captured.pop(dropped, None)
+
+    def exact(self, frame_id: int = 0, captured_ns: int = 0) -> tuple[int, Any, Joints] | None:
+        """(frame id, truth, joints) of the frame ``frame_id``, or with none given of the frame whose
+        capture time is within ``CAPTURE_MATCH_NS`` of ``captured_ns`` (the edge's Observation carries
+        the ring's stamp through a float of seconds); None when that frame is not (or no longer) kept."""
+        with self._lock:
+            if not frame_id and captured_ns:
+                near = [(abs(ns - captured_ns), fid) for fid, ns in self._captured.items()]
+                best = min(near, default=None)
+                if best is not None and best[0] <= CAPTURE_MATCH_NS:
+                    frame_id = best[1]
+            if not frame_id or frame_id not in self._frames:
+                return None
+            truth, joints = self._frames[frame_id]
+            return frame_id, truth, joints
 
     def get(self, frame_id: int) -> tuple[int, Any, Joints] | None:
         """(frame id, truth, joints) of ``frame_id``; of the newest frame when it is 0 or no longer kept."""
@@ -156,6 +181,44 @@ class TruthPublisher:
         self._pub.undeclare()
 
 
+class SimFrameTruth:
+    """Answers ``bilivla/sim/<cart>/frame-truth?frame_id=N`` (or ``?capture_ns=N``) with the ground truth
+    of that very camera frame (``Observation.frame_id`` / ``capture_mono_ns``: the ring's frame id and
+    stamp, carried by the edge), for the evaluation's oracle; an error reply naming why when the frame
+    is not kept (``TRUTH_FRAMES``) or the parameters are missing or malformed."""
+
+    def __init__(self, session: zenoh.Session, cart_id: str, truths: TruthLog) -> None:
+        self.cart_id, self.truths = cart_id, truths
+        self.refused = 0  # queries answered with an error
+        self._queryable = session.declare_queryable(keys.sim_frame_truth(cart_id), self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            frame_id = int(query.parameters.get("frame_id") or 0)
+            captured_ns = int(query.parameters.get("capture_ns") or 0)
+        except ValueError:
+            self._refuse(query, "frame_id and capture_ns must be integers")
+            return
+        if not frame_id and not captured_ns:
+            self._refuse(query, "give frame_id or capture_ns")
+            return
+        found = self.truths.exact(frame_id, captured_ns)
+        if found is None:
+            self._refuse(query, f"no ground truth kept for frame {frame_id or 'captured at ' + str(captured_ns)}")
+            return
+        found_id, truth, joints = found
+        message = truth_message(self.cart_id, 0, found_id, truth, joints)
+        query.reply(query.key_expr, message.SerializeToString())
+
+    def _refuse(self, query: zenoh.Query, reason: str) -> None:
+        self.refused += 1
+        log.warning("frame-truth query ?%s refused: %s", query.parameters, reason)
+        query.reply_err(reason.encode())
+
+    def close(self) -> None:
+        self._queryable.undeclare()
+
+
 def run_sim(settings: SimSettings, stop: threading.Event) -> None:
     """Run the simulator until ``stop`` is set or the parent process is gone. Raises what its parts
     raise at start (``FrameRingError``, ``OSError`` for a taken port, ``ZenohConnectError``)."""
@@ -174,7 +237,7 @@ def run_sim(settings: SimSettings, stop: threading.Event) -> None:
         closers.append(cart.stop)
         camera_config = CameraConfig(source="sim", fps=settings.fps, width=settings.width, height=settings.height)
         camera = SimCamera.for_cart(
-            Phantom(settings.seed),
+            Phantom(settings.seed, difficulty=settings.difficulty),
             cart,
             camera_config,
             seed=settings.seed,
@@ -188,7 +251,7 @@ def run_sim(settings: SimSettings, stop: threading.Event) -> None:
             frame_id = ring.write(frame.image, int(frame.captured_mono * 1e9))
             truth = camera.truth
             if truth is not None:
-                truths.add(frame_id, truth, camera.pose())
+                truths.add(frame_id, truth, camera.pose(), int(frame.captured_mono * 1e9))
 
         camera.add_listener(publish)
         camera.start()
@@ -197,13 +260,15 @@ def run_sim(settings: SimSettings, stop: threading.Event) -> None:
         closers.append(session.close)
         publisher = TruthPublisher(session, settings.cart_id, truths)
         closers.append(publisher.close)
+        closers.append(SimFrameTruth(session, settings.cart_id, truths).close)
         gateway = SocketcandGateway(settings.can_channel, settings.gateway_host, settings.gateway_port)
         gateway.start()  # last: its port is the sign that the simulator is up
         closers.append(gateway.stop)
         log.info(
-            "simulator up (pid %d): phantom seed %d, start %s (seed %s), frames %dx%d at %.0f FPS into ring %r, "
-            "drives on CAN channel %r via socketcand %s:%d",
-            os.getpid(), settings.seed, settings.start.value, settings.start_seed, settings.width, settings.height,
+            "simulator up (pid %d): phantom seed %d (%s difficulty), start %s (seed %s), frames %dx%d at %.0f FPS "
+            "into ring %r, drives on CAN channel %r via socketcand %s:%d",
+            os.getpid(), settings.seed, settings.difficulty, settings.start.value, settings.start_seed,
+            settings.width, settings.height,
             settings.fps, settings.ring, settings.can_channel, settings.gateway_host, gateway.port,
         )  # fmt: skip
         while not stop.wait(PARENT_POLL_S):

@@ -27,17 +27,27 @@ def _data_group() -> None:
 @data_app.command("generate")
 def generate_command(
     out: Annotated[Path, typer.Argument(help="Empty (or new) folder for the dataset.")],
-    size: Annotated[float, typer.Option(help="Fraction of the paper's 10k frames (1.0: 3.0k/2.6k/4.4k).")] = 1.0,
+    size: Annotated[
+        float, typer.Option(help="Fraction of the paper's 10k frames, at most 1 (1.0: 3.0k/2.6k/4.4k).")
+    ] = 1.0,
+    frames: Annotated[
+        int | None, typer.Option(help="Total frames instead of --size (split in the paper's proportions).")
+    ] = None,
+    difficulty: Annotated[
+        str, typer.Option(help="Phantom difficulty preset: easy, default (the evaluation's) or hard.")
+    ] = "default",
     seed: Annotated[int, typer.Option(help="Dataset seed: phantoms, start poses, exploration.")] = 0,
     workers: Annotated[int, typer.Option(help="Processes rendering episodes (same bytes for any number).")] = 1,
     overwrite: Annotated[bool, typer.Option(help="Replace a dataset already in OUT.")] = False,
 ) -> None:
     """Render and label episodes on the phantom; write JSON lines, JPEG frames and a dataset card."""
-    from evaluation.dataset import SPLITS, generate
+    from evaluation.dataset import PAPER_FRAMES, SPLITS, generate
 
     started = time.perf_counter()
+    if frames is not None:
+        size = frames / sum(PAPER_FRAMES.values())
     try:
-        card = generate(out, size=size, seed=seed, workers=workers, overwrite=overwrite)
+        card = generate(out, size=size, seed=seed, workers=workers, overwrite=overwrite, difficulty=difficulty)
     except (FileExistsError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from exc

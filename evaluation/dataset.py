@@ -21,11 +21,20 @@ clear of the small seeds closed-loop runs use) are divided 80/10/10 between the 
 frame shows an anatomy no training frame shows. Each split gets its share of each task's frames
 exactly; its last episode is cut to fit (a prefix of a trajectory is still one).
 
+The phantom is ``Phantom(seed, difficulty)`` (``difficulty`` a preset of sim.difficulty, default
+``"default"``, the evaluation's); its scope's mechanics (``TipMechanics``: backlash, slip, the branch
+taken) follow each episode's commanded joints, and its clock runs at the paper's 2 Hz from a random
+phase per episode (its motion, its exposure hunting). Frames carry the sensor noise its simulated
+camera adds (``sensor_noise_sigma`` None: the phantom's own), JPEG-compressed as the edge sends them.
+
 A record (JSON object, keys in this order): ``image`` (path relative to ``out``), ``stage``
 (``entry`` / ``lumen`` / ``calculus``), ``instruction`` (``Stage.instruction``), ``target``,
 ``bbox`` [x, y, w, h] normalised, ``action`` (the paper's spelling), ``episode``, ``step``,
-``seed`` (the phantom's: ``Phantom(seed).observe(Joints(*joints))`` re-renders the frame),
-``joints`` [θx, θy, θz] rad, ``wall_contact``, ``target_visible``.
+``seed`` (the phantom's), ``joints`` [θx, θy, θz] rad (commanded, one action from the frame
+before), ``wall_contact``, ``target_visible``, ``difficulty``, and where the tip really was:
+``tip`` [θx, θy, θz] (effective), ``branch`` and ``time_s``:
+``Phantom(seed, difficulty).observe(TipPlacement(Joints(*tip), Branch[branch.upper()]), time_s)``
+re-renders the frame (on ``easy``, ``tip`` equals ``joints`` and time does not matter).
 
 Generation is deterministic: the same ``seed``, ``size`` and config give the same bytes, whatever
 ``workers``. ``datasets.load_dataset(str(out))`` opens it (the card's ``configs``), as does
@@ -44,7 +53,7 @@ import shutil
 from collections import Counter
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import Executor, ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, TypedDict
@@ -57,6 +66,7 @@ from edge_agent.kinematics import clamp, delta
 from evaluation.labeller import label
 from services.codec import encode_jpeg
 from services.domain import Action, Stage
+from sim.difficulty import preset
 from sim.phantom import Phantom
 
 SPLITS: tuple[str, ...] = ("train", "validation", "test")
@@ -82,6 +92,14 @@ class FrameRecord(TypedDict):
     joints: list[float]
     wall_contact: bool
     target_visible: bool
+    difficulty: str
+    tip: list[float]
+    branch: str
+    time_s: float
+
+
+# The paper's closed-loop rate: the phantom's clock advances this much per dataset step.
+STEP_S = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,8 +122,11 @@ class DatasetConfig:
     phantom_seed_base: int = 10_000
     # JPEG quality of the frames (the edge sends quality 85).
     jpeg_quality: int = 85
-    # Gaussian sensor noise added before JPEG, grey levels (0: the noise-free rendering).
-    sensor_noise_sigma: float = 0.0
+    # Gaussian sensor noise added before JPEG, grey levels (0: the noise-free rendering; None: the
+    # phantom's own, as its simulated camera adds it).
+    sensor_noise_sigma: float | None = None
+    # Phantom difficulty preset (sim.difficulty).
+    difficulty: str = "default"
 
     def validate(self) -> None:
         if len(self.split_fractions) != 3 or any(f < 0 for f in self.split_fractions):
@@ -120,6 +141,7 @@ class DatasetConfig:
             raise ValueError(f"phantoms must be at least {len(SPLITS)} (one per split), not {self.phantoms}")
         if not 1 <= self.jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, not {self.jpeg_quality}")
+        preset(self.difficulty)  # ValueError naming the presets
 
 
 @dataclass
@@ -177,12 +199,21 @@ def generate(
     *,
     config: DatasetConfig | None = None,
     overwrite: bool = False,
+    difficulty: str | None = None,
 ) -> DatasetCard:
-    """Generate the dataset into ``out`` (module docstring) and return its card."""
+    """Generate the dataset into ``out`` (module docstring) and return its card. ``difficulty``
+    overrides the config's. Raises ``ValueError`` for a size outside (0, 1]: it is a fraction of the
+    paper's 10k frames, and 300 would start three million."""
     config = config or DatasetConfig()
+    if difficulty is not None:
+        config = replace(config, difficulty=difficulty)
     config.validate()
-    if not (math.isfinite(size) and size > 0):
-        raise ValueError(f"size must be a positive number (1.0: the paper's 10k frames), not {size}")
+    if not (math.isfinite(size) and 0 < size <= 1):
+        total = sum(PAPER_FRAMES.values())
+        raise ValueError(
+            f"size is a fraction of the paper's {total} frames, in (0, 1], not {size}"
+            + (f" (that would be {round(size * total)} frames); for a frame count use --frames" if size > 1 else "")
+        )
     if workers < 1:
         raise ValueError(f"workers must be at least 1, not {workers}")
     out = Path(out)
@@ -291,8 +322,8 @@ def _episodes(
 
 
 @functools.lru_cache(maxsize=2)
-def _phantom(seed: int) -> Phantom:
-    return Phantom(seed)
+def _phantom(seed: int, difficulty: str) -> Phantom:
+    return Phantom(seed, difficulty=difficulty)
 
 
 def _run_block(block: _Block) -> list[list[_Frame]]:
@@ -313,20 +344,25 @@ def _run_episode(block: _Block, index: int, max_frames: int) -> list[_Frame]:
     stage_index, split_index = list(Stage).index(stage), SPLITS.index(block.split)
     rng = np.random.default_rng([block.seed, stage_index, split_index, index])
     noise_rng = np.random.default_rng([block.seed, stage_index, split_index, index, 1])
-    phantom = _phantom(block.phantom_seed)
+    phantom = _phantom(block.phantom_seed, config.difficulty)
     kinematics = KinematicsConfig()
     episode = f"{stage.value}-{block.split}-{index:04d}"
-    joints = phantom.start_joints(stage, rng)
+    joints = phantom.start_joints(stage, rng, check_forward=False)
+    tip = phantom.tip()
+    placement = tip.place(joints)
+    clock = float(noise_rng.uniform(0.0, 20.0))  # the episode's phase of the phantom's motion
+    sigma = phantom.conditions.image.noise_sigma if config.sensor_noise_sigma is None else config.sensor_noise_sigma
     frames: list[_Frame] = []
     burst_action, burst_left, lost = Action.FORWARD, 0, 0
     for step in range(min(config.max_steps, max_frames)):
-        view = phantom.observe(joints)
+        t_s = round(clock + STEP_S * step, 3)
+        view = phantom.observe(placement, t_s)
         truth = view.truth
         target, box, action = label(truth, stage)
         visible = truth.box(stage.target) is not None
         image = view.image
-        if config.sensor_noise_sigma > 0:
-            noise = noise_rng.standard_normal(image.shape, dtype=np.float32) * config.sensor_noise_sigma
+        if sigma > 0:
+            noise = noise_rng.standard_normal(image.shape, dtype=np.float32) * sigma
             image = np.clip(image + noise, 0, 255).astype(np.uint8)
         record: FrameRecord = {
             "image": f"images/{block.split}/{episode}/{step:03d}.jpg",
@@ -341,6 +377,10 @@ def _run_episode(block: _Block, index: int, max_frames: int) -> list[_Frame]:
             "joints": list(joints.as_tuple()),
             "wall_contact": truth.wall_contact,
             "target_visible": visible,
+            "difficulty": config.difficulty,
+            "tip": list(placement.joints.as_tuple()),
+            "branch": placement.branch.name.lower(),
+            "time_s": t_s,
         }
         frames.append(_Frame(record, encode_jpeg(image, config.jpeg_quality)))
         lost = lost + 1 if not visible and not truth.wall_contact else 0
@@ -352,6 +392,8 @@ def _run_episode(block: _Block, index: int, max_frames: int) -> list[_Frame]:
         if burst_left > 0:
             action, burst_left = burst_action, burst_left - 1
         joints, _ = clamp(joints, joints + delta(action, kinematics), kinematics)
+        if action is not Action.STOP:
+            placement = tip.move(joints)
     return frames
 
 
@@ -430,7 +472,9 @@ def _card_markdown(card: DatasetCard) -> str:
         "episode and by phantom anatomy. Not real endoscopy: every image is rendered.",
         "",
         "Record: `image` (relative JPEG path), `stage`, `instruction`, `target`, `bbox` [x, y, w, h] normalised,",
-        "`action`, `episode`, `step`, `seed` (phantom), `joints` [θx, θy, θz] rad, `wall_contact`, `target_visible`.",
+        "`action`, `episode`, `step`, `seed` (phantom), `joints` [θx, θy, θz] rad (commanded), `wall_contact`,",
+        "`target_visible`, `difficulty`, and where the tip really was: `tip` [θx, θy, θz], `branch`, `time_s`.",
+        f"Phantom difficulty: `{card.config.difficulty}`.",
         "",
         "## Frames per split and task",
         "",

@@ -10,6 +10,8 @@ bilivla/server/<id>/admin/**         operator → server model commands
 bilivla/alive/cart/<id>              liveliness token of a cart
 bilivla/alive/server/<id>            liveliness token of a server
 bilivla/sim/<cart>/truth             simulator → demo / evaluation: the phantom's ground truth
+bilivla/sim/<cart>/frame-truth       simulator queryable: the ground truth of one camera frame
+                                     (``?frame_id=`` or ``?capture_ns=``), for the oracle only
 """
 
 from __future__ import annotations
@@ -74,6 +76,10 @@ def alive_server(server_id: str) -> str:
 
 def sim_truth(cart_id: str) -> str:
     return f"{ROOT}/sim/{_check('cart', cart_id)}/truth"
+
+
+def sim_frame_truth(cart_id: str) -> str:
+    return f"{ROOT}/sim/{_check('cart', cart_id)}/frame-truth"
 
 
 ALIVE_SERVERS = f"{ROOT}/alive/server/*"

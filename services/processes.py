@@ -23,6 +23,22 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def port_or_free(port: int, what: str) -> int:
+    """``port`` when it is free on 127.0.0.1, a free one for 0. Raises ``ValueError`` when it is taken:
+    a router started there would fail while another (say a demo's) answers in its place."""
+    if not port:
+        return free_port()
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError as exc:
+            raise ValueError(
+                f"{what} port {port} is in use (another demo or evaluation?): choose another or leave it out "
+                "for a free one"
+            ) from exc
+    return port
+
+
 def wait_port(port: int, timeout_s: float = 10.0, process: subprocess.Popen[bytes] | None = None) -> None:
     """Wait until something accepts TCP on 127.0.0.1:port. Raises ``TimeoutError``."""
     end = time.monotonic() + timeout_s

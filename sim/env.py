@@ -11,7 +11,9 @@ every ``step(action)``:
 3. waits until the drives' actual positions (whose angles are ``cart.joints()``) are within
    ``REACHED_TOLERANCE_COUNTS`` encoder counts of the target and have come to rest there (on the
    target count: at once; else still for ``SETTLE_S``), at most ``reach_timeout_s``;
-4. renders the phantom at ``origin + cart.joints()``.
+4. renders the phantom where the tip really is for ``origin + cart.joints()`` (the phantom's
+   ``TipMechanics``: backlash, slip and the branch taken remember the episode's history), at the
+   phantom's time ``step / render_fps`` (its motion and exposure hunting, where it has them).
 
 The drives power up at zero, so ``origin`` is where zero sits in the phantom, as in
 ``sim.camera.SimCamera.for_cart``: ``reset`` power-cycles the cart (a fresh ``SimulatedCart`` and
@@ -25,7 +27,8 @@ uint8)`` in **BGR**, as the edge camera delivers frames (noise-free: the phantom
 ``render()`` returns the same frame as RGB when ``render_mode == "rgb_array"``.
 
 Episodes: ``reset(seed=s)`` renders phantom ``s`` (the anatomy, lighting and appearance of
-``Phantom(s)``) from a start pose drawn from the env's generator seeded with ``s``; ``reset()``
+``Phantom(s, difficulty)``; ``difficulty`` a preset name of sim.difficulty, default ``"default"``)
+from a start pose drawn from the env's generator seeded with ``s``; ``reset()``
 without a seed draws the next phantom seed from that generator. ``options``: ``stage`` (``Stage``
 or its string; kept for later episodes) and ``phantom_seed`` (this phantom, start pose still
 from the generator). ``terminated`` is the stage's success criterion
@@ -39,7 +42,7 @@ Reward, for RL experiments only (the paper's evaluation is the success rate, ``i
 ``info``: ``stage``, ``phantom_seed``, ``step``; the ground truth — ``boxes`` (target name →
 ``(x, y, w, h)`` normalised, or ``None`` when not visible), ``wall_contact``, ``success``,
 ``entry_reached``, ``calculus_discovered``, ``calculus_centred``, ``region``, ``depth_mm``,
-``orifice_distance_mm``, ``calculus_distance_mm``; ``joints`` (the drives' actual angles,
+``orifice_distance_mm``, ``calculus_distance_mm``, ``branch``; ``joints`` (the drives' actual angles,
 ``(θx, θy, θz)`` rad from zero), ``setpoint`` (the last commanded target) and ``clamped`` (the
 clamp cut the last request); ``label`` (``Action``: the oracle, ``truth.label(stage)``) and
 ``label_index`` (its index in the action space).
@@ -71,8 +74,10 @@ from edge_agent.kinematics import clamp, delta
 from edge_agent.motors import CanopenMotorBus, MotorError
 from services.cart import joints_to_counts
 from services.domain import Action, Joints, Stage
+from sim.difficulty import Difficulty, preset
 from sim.drives import SimulatedCart
 from sim.phantom import GroundTruth, Phantom, PhantomConfig, SimView
+from sim.tip import TipMechanics
 
 ENV_ID = "BiliVLA/Phantom-v0"
 ACTIONS: tuple[Action, ...] = tuple(Action)
@@ -126,12 +131,14 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
         render_mode: str | None = None,
         *,
         reach_timeout_s: float = DEFAULT_REACH_TIMEOUT_S,
+        difficulty: str | Difficulty = "default",
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, not {max_steps}")
         self.stage = Stage.parse(stage)
+        self.difficulty = preset(difficulty)
         self.max_steps = max_steps
         self.config = config or PhantomConfig()
         self.kinematics = kinematics or KinematicsConfig()
@@ -157,6 +164,7 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
         self._clamped = False
         self._steps = 0
         self._view: SimView | None = None
+        self._tip: TipMechanics | None = None
 
     # -- the drives ----------------------------------------------------------------------------------
 
@@ -269,13 +277,19 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
         if phantom_seed is None:
             phantom_seed = seed if seed is not None else int(self.np_random.integers(2**31))
         phantom = self._phantom
-        if phantom is None or phantom.seed != phantom_seed or phantom.config != self.config:
-            phantom = self._phantom = Phantom(int(phantom_seed), self.config)
+        if (
+            phantom is None
+            or phantom.seed != phantom_seed
+            or phantom.config != self.config
+            or phantom.difficulty != self.difficulty
+        ):
+            phantom = self._phantom = Phantom(int(phantom_seed), self.config, self.difficulty)
         self._origin = phantom.start_joints(self.stage, self.np_random)
         cart, _ = self._power_cycle()
         self._setpoint, self._clamped, self._steps = Joints(), False, 0
         joints = cart.joints()
-        self._view = view = phantom.observe(self._origin + joints)
+        self._tip = phantom.tip()
+        self._view = view = phantom.observe(self._tip.place(self._origin + joints))
         return view.image.copy(), self._info(view.truth, joints)
 
     def step(self, action: ActionLike) -> tuple[Observation, float, bool, bool, dict[str, Any]]:
@@ -292,7 +306,9 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
             joints = self._move_to(target)
             self._setpoint = target
         self._steps += 1
-        self._view = view = phantom.observe(self._origin + joints)
+        assert self._tip is not None
+        t_s = self._steps / float(self.metadata["render_fps"])
+        self._view = view = phantom.observe(self._tip.move(self._origin + joints), t_s)
         truth = view.truth
         terminated = truth.success(self.stage)
         truncated = not terminated and self._steps >= self.max_steps
@@ -333,6 +349,7 @@ class PhantomEnv(gym.Env[Observation, ActionLike]):
             "depth_mm": truth.depth_mm,
             "orifice_distance_mm": truth.orifice_distance_mm,
             "calculus_distance_mm": truth.calculus_distance_mm,
+            "branch": truth.branch,
             "joints": joints.as_tuple(),
             "setpoint": self._setpoint.as_tuple(),
             "clamped": self._clamped,

@@ -42,10 +42,16 @@ class Recorder:
 
 
 class SimEdge:
-    """``servers``: the server ids whose decisions (signed with ``tests.trust.SERVER_KEY``) it executes."""
+    """``servers``: the server ids whose decisions (signed with ``tests.trust.SERVER_KEY``) it executes;
+    ``difficulty``: the phantom's preset (sim.difficulty; ``easy`` is the phantom these tests were written on)."""
 
     def __init__(
-        self, router_port: int, seed: int = 3, servers: tuple[str, ...] = (SCRIPTED,), **overrides: Any
+        self,
+        router_port: int,
+        seed: int = 3,
+        servers: tuple[str, ...] = (SCRIPTED,),
+        difficulty: str = "easy",
+        **overrides: Any,
     ) -> None:
         self.cart_id = f"cart-{uuid.uuid4().hex[:6]}"
         settings: dict[str, Any] = {
@@ -73,7 +79,8 @@ class SimEdge:
             self.recorder = Recorder()
             self.cart = SimulatedCart(self.config.can)
             self.cart.start()
-            self.camera = SimCamera.for_cart(Phantom(seed), self.cart, self.config.camera, seed=seed)
+            phantom = Phantom(seed, difficulty=difficulty)
+            self.camera = SimCamera.for_cart(phantom, self.cart, self.config.camera, seed=seed)
             self.process: EdgeProcess = build_edge(
                 self.config, self.session, subscribers=[self.recorder], camera=self.camera
             )

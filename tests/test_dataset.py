@@ -1,5 +1,9 @@
 """The generated BiliVLA-Motion dataset: proportions, split by episode, labels that re-derive from the
-phantom, exploration, determinism, and that ``datasets`` opens it."""
+phantom, exploration, determinism, and that ``datasets`` opens it.
+
+The module's dataset is of the ``easy`` phantom without sensor noise (where commanded and effective
+joints coincide, so trajectories can be checked action by action); one of the ``default`` difficulty
+checks that its frames re-derive from the recorded tip placement and time."""
 
 from __future__ import annotations
 
@@ -18,15 +22,18 @@ from edge_agent.kinematics import clamp, delta
 from evaluation.dataset import PAPER_FRAMES, SPLITS, DatasetConfig, FrameRecord, generate, load_records, read_image
 from evaluation.labeller import label
 from services.domain import Action, Box, Joints, Stage
+from sim.anatomy import Branch
 from sim.phantom import Phantom
+from sim.tip import TipPlacement
 
 SIZE = 0.01
+EASY = DatasetConfig(difficulty="easy", sensor_noise_sigma=0.0)
 
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("motion") / "ds"
-    generate(out, size=SIZE, seed=0)
+    generate(out, size=SIZE, seed=0, config=EASY)
     return out
 
 
@@ -85,7 +92,7 @@ def test_labels_and_images_re_derive_from_the_phantom(dataset: Path) -> None:
     """Re-render frames from (seed, joints): the stored label is the labeller's, the image the rendering."""
     records = [r for split in SPLITS for r in load_records(dataset, split)]
     for r in records[:: max(1, len(records) // 12)]:
-        view = Phantom(r["seed"]).observe(Joints(*r["joints"]))
+        view = Phantom(r["seed"], difficulty="easy").observe(Joints(*r["joints"]))
         target, box, action = label(view.truth, Stage(r["stage"]))
         assert (target.value, action.value) == (r["target"], r["action"])
         assert r["bbox"] == pytest.approx([box.x, box.y, box.w, box.h], abs=1e-6)
@@ -113,7 +120,7 @@ def test_trajectories_follow_the_expert_with_exploration(dataset: Path) -> None:
 
 
 def test_without_exploration_every_step_is_the_experts(tmp_path: Path) -> None:
-    config = DatasetConfig(burst_probability=0.0)
+    config = DatasetConfig(burst_probability=0.0, difficulty="easy")
     generate(tmp_path / "expert", size=0.003, seed=1, config=config)
     kinematics = KinematicsConfig()
     steps = 0
@@ -138,14 +145,14 @@ def test_exploration_reaches_off_centre_views_and_wall_contact(dataset: Path) ->
 
 def test_same_seed_same_bytes_other_seed_other_data(tmp_path: Path, dataset: Path) -> None:
     again = tmp_path / "again"
-    generate(again, size=SIZE, seed=0)
+    generate(again, size=SIZE, seed=0, config=EASY)
     first, second = files(dataset), files(again)
     assert list(first) == list(second)
     assert first == second
     # Another seed draws other phantoms and starts (compared on the first frame, which is the same
     # trajectory's whatever the size).
     other = tmp_path / "other"
-    generate(other, size=0.003, seed=1)
+    generate(other, size=0.003, seed=1, config=EASY)
     mine, theirs = load_records(dataset, "train")[0], load_records(other, "train")[0]
     assert mine["episode"] == theirs["episode"] == "entry-train-0000"
     assert (mine["seed"], mine["joints"]) != (theirs["seed"], theirs["joints"])
@@ -154,7 +161,7 @@ def test_same_seed_same_bytes_other_seed_other_data(tmp_path: Path, dataset: Pat
 @pytest.mark.slow
 def test_workers_do_not_change_the_bytes(tmp_path: Path, dataset: Path) -> None:
     parallel = tmp_path / "parallel"
-    generate(parallel, size=SIZE, seed=0, workers=2)
+    generate(parallel, size=SIZE, seed=0, workers=2, config=EASY)
     assert files(parallel) == files(dataset)
 
 
@@ -194,11 +201,17 @@ def test_refuses_a_non_empty_folder_unless_overwriting(tmp_path: Path) -> None:
     out.mkdir()
     (out / "notes.txt").write_text("keep me")
     with pytest.raises(FileExistsError, match="not empty"):
-        generate(out, size=0.003)
-    generate(out, size=0.003, overwrite=True)
+        generate(out, size=0.003, config=EASY)
+    generate(out, size=0.003, overwrite=True, config=EASY)
     assert (out / "notes.txt").read_text() == "keep me", "overwrite removes only what generate writes"
     with pytest.raises(ValueError, match="size"):
         generate(tmp_path / "zero", size=0.0)
+    # A size is a fraction: 300 would be three million frames, refused before anything is written.
+    with pytest.raises(ValueError, match=r"in \(0, 1\], not 300 \(that would be 3000000 frames\); .*--frames"):
+        generate(tmp_path / "huge", size=300)
+    assert not (tmp_path / "huge").exists()
+    with pytest.raises(ValueError, match="Did you mean 'hard'"):
+        generate(tmp_path / "typo", size=0.003, difficulty="hrad")
     with pytest.raises(ValueError, match="sum to 1"):
         generate(tmp_path / "bad", size=0.01, config=DatasetConfig(split_fractions=(0.8, 0.1, 0.2)))
 
@@ -207,7 +220,9 @@ def test_generate_command(tmp_path: Path) -> None:
     from evaluation.data_cli import data_app
 
     out = tmp_path / "cli"
-    result = CliRunner().invoke(data_app, ["generate", str(out), "--size", "0.003", "--seed", "2"])
+    result = CliRunner().invoke(
+        data_app, ["generate", str(out), "--size", "0.003", "--seed", "2", "--difficulty", "easy"]
+    )
     assert result.exit_code == 0, result.output
     assert "train" in result.output and "frames in" in result.output
     train = sum(round(round(n * 0.003) * 0.8) for n in PAPER_FRAMES.values())
@@ -215,3 +230,30 @@ def test_generate_command(tmp_path: Path) -> None:
     again = CliRunner().invoke(data_app, ["generate", str(out), "--size", "0.003"])
     assert again.exit_code == 2 and "not empty" in again.output
     assert json.loads((out / "test.jsonl").read_text().splitlines()[0])["stage"] == "entry"
+    huge = CliRunner().invoke(data_app, ["generate", str(tmp_path / "huge"), "--size", "300"])
+    assert huge.exit_code == 2 and "3000000 frames" in huge.output and not (tmp_path / "huge").exists()
+    counted = CliRunner().invoke(
+        data_app, ["generate", str(tmp_path / "counted"), "--frames", "30", "--difficulty", "easy"]
+    )
+    assert counted.exit_code == 0, counted.output
+    assert sum(len(load_records(tmp_path / "counted", split)) for split in SPLITS) == 30
+
+
+def test_default_difficulty_frames_re_derive_from_the_tip_placement_and_time(tmp_path: Path) -> None:
+    """On the evaluation's phantom the tip's history and the clock matter: each record says where the
+    tip really was (effective joints, branch) and when, and re-rendering that gives the frame."""
+    out = tmp_path / "default"
+    generate(out, size=0.003, seed=3, config=DatasetConfig(sensor_noise_sigma=0.0))
+    records = [r for split in SPLITS for r in load_records(out, split)]
+    assert {r["difficulty"] for r in records} == {"default"}
+    assert any(r["tip"] != r["joints"] for r in records), "backlash and slip: the tip is not where commanded"
+    times = [r["time_s"] for r in records if r["episode"] == records[0]["episode"]]
+    assert times == pytest.approx([times[0] + 0.5 * i for i in range(len(times))]), "the paper's 2 Hz"
+    for r in records[:: max(1, len(records) // 6)]:
+        placement = TipPlacement(Joints(*r["tip"]), Branch[r["branch"].upper()])
+        view = Phantom(r["seed"], difficulty="default").observe(placement, r["time_s"])
+        target, box, action = label(view.truth, Stage(r["stage"]))
+        assert (target.value, action.value) == (r["target"], r["action"])
+        assert r["bbox"] == pytest.approx([box.x, box.y, box.w, box.h], abs=1e-6)
+        stored = read_image(out, r).astype(np.int16)
+        assert np.abs(stored - view.image.astype(np.int16)).mean() < 3.0, "JPEG of the same rendering"

@@ -118,7 +118,7 @@ def test_focus_region_boundary_is_44_px_inclusive() -> None:
 
 
 def test_label_of_a_rendered_frame_is_the_phantoms_own_rule() -> None:
-    phantom = Phantom(3)
+    phantom = Phantom(3)  # the default difficulty: the evaluation's
     for stage in Stage:
         view = phantom.observe(phantom.start_joints(stage, np.random.default_rng(5)))
         rule = view.truth.label(stage)

@@ -43,6 +43,7 @@ def make_env() -> Iterator[MakeEnv]:
     envs: list[PhantomEnv] = []
 
     def make(*args: Any, **kwargs: Any) -> PhantomEnv:
+        kwargs.setdefault("difficulty", "easy")  # the phantom these tests' views and moves were made on
         env = PhantomEnv(*args, **kwargs)
         envs.append(env)
         return env

@@ -1,5 +1,9 @@
 """The simulated phantom: images, ground truth, the scope's kinematics, the paper's tasks in closed loop.
 
+These tests pin the ``easy`` difficulty (sim.difficulty): the phantom as it was before the difficulty
+parameters, whose kinematics and views they check exactly. tests/test_sim_difficulty.py checks the
+``default`` and ``hard`` presets.
+
 The closed loops here apply the edge's joint convention directly to the joints (no drives, no
 network): Δθx = bx·bend_step, Δθy = −by·bend_step, forward / backward ±insertion_step, clamped to
 the joint limits. The oracle grounds the stage's target with the phantom's true box and picks the
@@ -31,7 +35,7 @@ Policy = Callable[[SimView, Stage], Action]
 @functools.cache
 def phantom(seed: int) -> Phantom:
     """Phantoms are pure functions of the joints, so tests may share them."""
-    return Phantom(seed)
+    return Phantom(seed, difficulty="easy")
 
 
 def start(seed: int, stage: Stage) -> Joints:
@@ -92,7 +96,7 @@ def test_image_is_640x480_bgr_uint8() -> None:
 
 
 def test_same_seed_same_phantom_and_start() -> None:
-    a, b = Phantom(5), Phantom(5)
+    a, b = Phantom(5, difficulty="easy"), Phantom(5, difficulty="easy")
     ja = a.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(1))
     jb = b.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(1))
     assert ja == jb

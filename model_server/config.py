@@ -17,7 +17,8 @@ class ServerConfig:
     server_id: str = "server-1"
     pool: str = "default"
     # Backend by name in model_server/backends/base.py:BACKENDS: reference (the classical baseline),
-    # qwen-vl (a local Qwen-VL checkpoint), il-cnn (the imitation-learning baseline).
+    # qwen-vl (a local Qwen-VL checkpoint), il-cnn (the imitation-learning baseline), and the
+    # evaluation's baselines oracle, always-forward and majority (model = a dataset).
     backend: str = "reference"
     # qwen-vl: the checkpoint directory (safetensors, loaded offline) and an optional LoRA adapter.
     model: str = ""
@@ -97,5 +98,6 @@ class ServerConfig:
             "adapter_dir": self.adapter or None,
             "device": self.device or None,
             "dtype": self.dtype or None,
+            "zenoh": self.zenoh,  # the oracle asks the simulator for the ground truth over the server's Zenoh
         }
         return {name: values[name] for name in backend_spec(self.backend).options}

@@ -298,13 +298,17 @@ class Engine:
                 self._answer(item, pb.DECISION_BAD_REQUEST, str(exc), Outcome.BAD_REQUEST)
                 continue
             options = item.options or RequestOptions()
+            o = item.observation
             request = BackendRequest(
                 image,
-                Stage(PB_TO_STAGE[item.observation.stage]),
-                item.observation.instruction,
+                Stage(PB_TO_STAGE[o.stage]),
+                o.instruction,
                 options.sampling,
                 options.max_tokens,
-                _guarded(options.on_text, item.observation.cart_id),
+                _guarded(options.on_text, o.cart_id),
+                cart_id=o.cart_id,
+                capture_mono_ns=o.capture_mono_ns,
+                frame_id=o.frame_id,
             )
             decoded.append((item, request))
         preprocessed = time.monotonic()

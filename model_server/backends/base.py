@@ -60,6 +60,11 @@ class BackendRequest:
     # the thread running the batch; the pieces add up to ``raw_output``. A backend that generates no tokens
     # never calls it (its whole text comes with the result).
     on_text: Callable[[str], None] | None = None
+    # Which cart sent it, when and which camera frame it was (the Observation's): no model reads them;
+    # the evaluation's oracle asks the simulator for that frame's ground truth with them.
+    cart_id: str = ""
+    capture_mono_ns: int = 0
+    frame_id: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,7 +167,25 @@ BACKENDS: dict[str, BackendSpec] = {
         shares_base=True,
     ),
     "il-cnn": BackendSpec("model_server.backends.il_cnn:ILCNNBackend", options=("model_dir", "device")),
+    # Evaluation baselines (model_server.backends.baselines): never for a real cart.
+    "oracle": BackendSpec(
+        "model_server.backends.baselines:OracleBackend",
+        needs_model=False,
+        options=("zenoh",),
+        label="oracle (ground truth + the paper's rule; upper bound, evaluation only)",
+    ),
+    "always-forward": BackendSpec(
+        "model_server.backends.baselines:AlwaysForwardBackend", needs_model=False, label="always-forward (baseline)"
+    ),
+    # Its "model" is the dataset whose train split it counts actions in.
+    "majority": BackendSpec(
+        "model_server.backends.baselines:MajorityActionBackend",
+        options=("model_dir",),
+        label="majority action (baseline)",
+    ),
 }
+# Baselines that stand beside every evaluation (evaluation.report), in the order of its table.
+BASELINES: tuple[str, ...] = ("oracle", "always-forward", "majority")
 
 
 def backend_spec(name: str) -> BackendSpec:

@@ -5,7 +5,8 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
 
-.PHONY: setup demo test test-slow lint bench soak proto clean images images-check lock lock-check deploy-check
+.PHONY: setup demo test test-slow lint bench bench-learning eval-check soak proto clean images images-check lock \
+	lock-check deploy-check
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -63,7 +64,7 @@ bench: setup
 	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json
 	$(PY) bench/grammar_mask.py --out artifacts/bench/grammar_mask.json
-	$(PY) -m bench.train_learning --out artifacts/bench/train_learning.json
+	$(MAKE) bench-learning
 	$(PY) bench/console_estop.py --out artifacts/bench/console_estop.json
 	$(PY) bench/recorder_fsync.py --out artifacts/bench/recorder_fsync.json
 	$(PY) bench/drive_safety.py --out artifacts/bench/drive_safety.json
@@ -72,6 +73,17 @@ bench: setup
 MINUTES ?= 30
 soak: setup
 	$(PY) bench/heartbeat_soak.py --minutes $(MINUTES) --out artifacts/bench/heartbeat_soak.json
+
+## Does training learn? SFT then GRPO of a somewhat larger tiny Qwen3-VL for about an hour on the CPU
+## (PR / mIoU on the held-out split, the GRPO temperature probe, each reward term's gain).
+bench-learning: setup
+	$(PY) -m bench.train_learning --work artifacts/learning --out artifacts/bench/train_learning.json
+
+## The evaluation's measurement (docs/evaluation.md): reference, oracle, always-forward and majority on
+## the default phantom, 11 trials x 50 steps at 2 Hz, a new anatomy per trial, on a seed no test uses.
+eval-check: setup
+	$(VENV)/bin/bilivla data generate artifacts/eval-data --frames 1000 --workers 2 --overwrite
+	$(VENV)/bin/bilivla eval --backend reference --dataset artifacts/eval-data --seed 1707 --out artifacts/eval-check
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

@@ -11,11 +11,14 @@ rng)`` for the trial's task, and whose steps are flight-recorded under ``<out>/r
 process per trial is the simulated counterpart of re-placing the scope and homing the drives; it
 costs about a second (measured: edge spawn → liveliness token, ``TrialRecord.startup_s``).
 
-Seeds: the phantom (anatomy, lighting) is ``Phantom(seed)`` for every trial, as the paper uses one
-physical phantom; with ``vary_anatomy`` each trial draws its own. The start pose of trial ``i`` of
-task ``t`` is drawn from ``start_seed = SeedSequence([seed, t, i])``: start poses are reproducible
-and independent of which tasks or how many trials are run. Runs are not bit for bit: which noisy
-camera frame a step sees, and the host's load (deadline misses), depend on timing.
+Seeds: with ``vary_anatomy`` (the default) each trial draws its own phantom,
+``Phantom(start_seed, difficulty)``: a new anatomy, scope and conditions per trial; without it every
+trial runs on ``Phantom(seed, difficulty)``, as the paper uses one physical phantom. The start pose
+of trial ``i`` of task ``t`` is drawn from ``start_seed = SeedSequence([seed, t, i])``: start poses
+are reproducible and independent of which tasks or how many trials are run. ``difficulty`` is a
+preset of sim.difficulty (``default``, the evaluation's; ``easy``, the demo's; ``hard``). Runs are not
+bit for bit: which noisy camera frame a step sees, the phantom's clock (its motion) and the host's
+load (deadline misses) depend on timing.
 
 The operator's side, per trial: wait for the cart's liveliness and for it to see the server, send
 the task's StageCommand, ENABLE, then judge on the simulator's ground truth (``bilivla/sim/<cart>/
@@ -149,6 +152,8 @@ class ClosedLoopResult:
     records: list[TrialRecord]
     wall_s: float = 0.0
     stack_startup_s: float = 0.0  # router + model server until the server's liveliness token
+    difficulty: str = "default"
+    edge_overrides: dict[str, Any] = field(default_factory=dict)  # EdgeConfig keys set for every trial
 
     def task_records(self, task: str | Stage) -> list[TrialRecord]:
         value = Stage.parse(task).value if isinstance(task, str) else task.value
@@ -204,11 +209,13 @@ def run_closed_loop(
     trials: int = 11,
     max_steps: int = 50,
     seed: int = 0,
-    step_hz: float = 4.0,
+    step_hz: float = 2.0,
     out: Path = Path("artifacts/eval"),
     *,
     deadline_s: float | None = None,
-    vary_anatomy: bool = False,
+    vary_anatomy: bool = True,
+    difficulty: str = "default",
+    router_port: int = 0,
     edge_overrides: Mapping[str, Any] | None = None,
     server_timeout_s: float = 120.0,
     start_timeout_s: float = 60.0,
@@ -220,6 +227,7 @@ def run_closed_loop(
     """Run ``trials`` trials of each task through router, model server and edge processes.
 
     ``deadline_s``: the edge's decision deadline (default ``min(0.25, 0.6 / step_hz)``, the demo's).
+    ``router_port``: the router's port on 127.0.0.1 (0: a free one), so that runs can sit side by side.
     ``edge_overrides``: extra dotted ``EdgeConfig`` keys for every trial's edge (fault injection).
     ``stall_timeout_s`` / ``trial_timeout_s`` default to ``10 + 5 / step_hz`` and
     ``start_timeout_s + 30 + 3 · max_steps / step_hz``. ``infra_retries``: how often a trial that
@@ -231,6 +239,9 @@ def run_closed_loop(
         raise ValueError("no tasks to evaluate: give entry, lumen and/or calculus")
     if trials < 1 or max_steps < 1 or step_hz <= 0:
         raise ValueError(f"trials ({trials}), max_steps ({max_steps}) and step_hz ({step_hz}) must be positive")
+    from sim.difficulty import preset
+
+    difficulty = preset(difficulty).name  # an unknown preset is refused here, before any process starts
     deadline = deadline_s if deadline_s is not None else min(0.25, 0.6 / step_hz)
     plan = _TrialPlan(
         max_steps=max_steps,
@@ -242,6 +253,7 @@ def run_closed_loop(
             trial_timeout_s if trial_timeout_s is not None else start_timeout_s + 30.0 + 3.0 * max_steps / step_hz
         ),
         edge_overrides=dict(edge_overrides or {}),
+        difficulty=difficulty,
     )
     result = ClosedLoopResult(
         backend=backend,
@@ -254,18 +266,20 @@ def run_closed_loop(
         deadline_s=deadline,
         vary_anatomy=vary_anatomy,
         records=[],
+        difficulty=difficulty,
+        edge_overrides=dict(edge_overrides or {}),
     )
     out.mkdir(parents=True, exist_ok=True)
     journal = out / "trials.jsonl"
     journal.write_text("")
     began = time.monotonic()
     from services.config import ZenohConfig
-    from services.processes import ProcessGroup, free_port, wait_port
+    from services.processes import ProcessGroup, port_or_free, wait_port
     from services.signing import throwaway_keys
     from services.zenoh_session import open_session
 
     with ProcessGroup(out / "logs") as procs:
-        router_port = free_port()
+        router_port = port_or_free(router_port, "router")
         endpoint = f"tcp/127.0.0.1:{router_port}"
         router = procs.start("router", ["router", "--listen", endpoint])
         wait_port(router_port, 15.0, router)
@@ -355,6 +369,7 @@ class _TrialPlan:
     stall_timeout_s: float
     trial_timeout_s: float
     edge_overrides: dict[str, Any]
+    difficulty: str = "default"
 
 
 class _TrialWatcher:
@@ -428,6 +443,8 @@ def _run_trial(
             str(spec.phantom_seed),
             "--sim-start-seed",
             str(spec.start_seed),
+            "--sim-difficulty",
+            plan.difficulty,
             "--cart-id",
             cart_id,
             "--connect",

@@ -417,7 +417,7 @@ def test_bilivla_eval_scores_a_dataset_and_runs_the_loop(tmp_path: Path) -> None
     assert made.returncode == 0, made.stderr
     ran = cli(
         "eval", "--tasks", "lumen", "--trials", "1", "--max-steps", "6", "--dataset", str(tmp_path / "ds"),
-        "--limit", "12", "--out", str(tmp_path / "out"),
+        "--limit", "12", "--no-baselines", "--out", str(tmp_path / "out"),
     )  # fmt: skip
     assert ran.returncode == 0, ran.stdout + ran.stderr
     ours = next(line for line in ran.stdout.splitlines() if line.startswith("reference"))
@@ -430,3 +430,113 @@ def test_bilivla_eval_scores_a_dataset_and_runs_the_loop(tmp_path: Path) -> None
     results = json.loads((tmp_path / "out" / "results.json").read_text())
     assert len(results["closed_loop"]["records"]) == 1
     assert set(results["offline"]) == {"entry", "lumen", "calculus", "total"}
+    # The report says which dataset and how many test frames stand behind mIoU / PR, and the rate.
+    source = results["offline_source"]
+    assert source["dataset"] == str(tmp_path / "ds") and source["split"] == "test"
+    assert source["frames"]["total"] == 12 == sum(source["frames"][t] for t in ("entry", "lumen", "calculus"))
+    assert results["protocol"]["step_hz"] == 2.0 and results["protocol"]["difficulty"] == "default"
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert f"`{tmp_path / 'ds'}` (test split)" in report and "not the paper's 2 Hz" not in report
+
+
+# ------------------------------------------------------------------- baselines, provenance, fixes
+
+
+def test_report_shows_baselines_the_data_behind_each_row_and_a_rate_other_than_2_hz(
+    handmade: ClosedLoopResult, tmp_path: Path
+) -> None:
+    from evaluation.report import ORACLE_NOTE, Evaluated
+
+    oracle = Evaluated(_result(handmade.records), "oracle (upper bound)", {}, {"note": ORACLE_NOTE}, baseline=True)
+    source = {
+        "dataset": "/data/ds",
+        "split": "test",
+        "frames": {"entry": 30, "lumen": 26, "calculus": 44, "total": 100},
+    }
+    files = write_report(handmade, tmp_path, {"total": {"miou": 0.5, "pr": 0.4}}, source=source, others=[oracle])
+    report = files.report_md.read_text()
+    assert "**Step rate 4 Hz, not the paper's 2 Hz.**" in report  # the handmade run's 4 Hz is flagged
+    assert (
+        "| reference (classical baseline, not BiliVLA) | `/data/ds` (test split) | 30 / 26 / 44 / 100 | 4 Hz" in report
+    )
+    assert f"| oracle (upper bound) | {ORACLE_NOTE} | - |" in report
+    results = json.loads(files.results_json.read_text())
+    assert [r["label"] for r in results["rows"]] == [
+        "reference (classical baseline, not BiliVLA)",
+        "oracle (upper bound)",
+    ]
+    assert [r["from_paper"] for r in results["table"]] == [False, False] + [True] * len(PAPER_ROWS)
+    assert results["rows"][1]["baseline"] and results["rows"][1]["summary"]["total"]["trials"] == 9
+
+
+def test_rows_of_earlier_runs_stand_beside_only_on_the_same_protocol(
+    handmade: ClosedLoopResult, tmp_path: Path
+) -> None:
+    from evaluation.report import load_beside, protocol
+
+    write_report(handmade, tmp_path / "earlier")
+    rows = load_beside([tmp_path / "earlier" / "results.json"], protocol(handmade))
+    assert [r.result for r in rows] == [handmade]
+    other = protocol(handmade) | {"seed": 1}
+    with pytest.raises(ValueError, match="another protocol"):
+        load_beside([tmp_path / "earlier" / "results.json"], other)
+
+
+@pytest.mark.timeout(300)
+def test_dataset_scoring_follows_a_registry_version(tmp_path: Path) -> None:
+    """`--serve-arg=--registry R --serve-arg=--version V` with --dataset scores what the server serves
+    (it used to fail with 'missing model_dir')."""
+    from evaluation.dataset import DatasetConfig, generate
+    from evaluation.report import _offline_figures, _served_version
+    from model_server.registry import pack
+
+    assert _served_version(["--registry", "/r", "--version=ref/1"]) == ("/r", "ref/1")
+    assert _served_version(["--set", "registry=/r", "--set=version=a/b"]) == ("/r", "a/b")
+    assert _served_version(["--model", "m"]) == (None, None)
+    generate(tmp_path / "ds", size=0.003, seed=2, config=DatasetConfig(difficulty="easy"))
+    pack(None, tmp_path / "registry", "ref", "1", backend="reference")
+    served = ["--registry", str(tmp_path / "registry"), "--version", "ref/1"]  # the --serve-arg values
+    figures, source = _offline_figures("qwen-vl", None, None, tmp_path / "ds", 6, served)
+    assert set(figures) == {"entry", "lumen", "calculus", "total"} and source["frames"]["total"] == 6
+    with pytest.raises(typer.Exit):
+        _offline_figures("qwen-vl", None, None, tmp_path / "ds", 6, ["--version", "ref/1"])  # no registry
+
+
+def test_a_router_port_in_use_is_refused_not_shared() -> None:
+    import socket
+
+    from services.processes import port_or_free
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(ValueError, match=f"port {port} is in use"):
+            port_or_free(port, "router")
+    assert port_or_free(0, "router") > 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_baselines_run_beside_the_evaluated_backend(tmp_path: Path) -> None:
+    """`bilivla eval` runs the oracle and always-forward on the same seeds, each through its own
+    server, on a router port given to it; the report holds their rows."""
+    from evaluation.report import run_eval
+    from services.processes import free_port
+
+    patient = {"camera.max_frame_age_s": 1.0}
+    result, files, others = run_eval(
+        "reference", [], ["lumen"], 1, 4, 11, 2.0, tmp_path, baselines=("oracle", "always-forward", "majority"),
+        edge_overrides=patient, router_port=free_port(),
+    )  # fmt: skip
+    assert [e.result.backend for e in others] == ["oracle", "always-forward"], "majority needs a dataset"
+    for e in [*others]:
+        (record,) = e.result.records
+        assert record.start_seed == result.records[0].start_seed, "the same start pose"
+        assert not record.infrastructure, record.end_reason
+    oracle = others[0].result.records[0]
+    assert oracle.steps >= 1 and oracle.fallbacks.get("format_failure", 0) < oracle.steps, "it found the truth"
+    forward = others[1].result.records[0]
+    assert set(forward.actions) <= {"forward", "backward"}, forward.actions
+    results = json.loads(files.results_json.read_text())
+    assert [r["backend"] for r in results["rows"]] == ["reference", "oracle", "always-forward"]

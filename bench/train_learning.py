@@ -1,19 +1,31 @@
-"""Does BiliVLA's training learn? SFT then GRPO of the tiny Qwen3-VL on a small generated dataset, on a CPU.
+"""Does BiliVLA's training learn? SFT then GRPO of a tiny Qwen3-VL on a generated dataset, on a CPU.
 
-A benchmark, not a timed test (``python -m bench.train_learning``): it generates a dataset
-(``evaluation.dataset.generate``), builds the tiny random checkpoint (``init_tiny``), and measures the
-action precision rate PR and mIoU on the held-out **test** split (phantoms no training frame shows),
-decoded as served (``QwenVLBackend`` + ``evaluate_backend``, grammar-constrained), for:
+A benchmark, not a timed test (``python -m bench.train_learning``, ``make bench-learning``): it
+generates a dataset of the evaluation's phantom (``evaluation.dataset.generate``, difficulty
+``default``), builds a random checkpoint somewhat larger than the tests' (``init_tiny(scale=2)``:
+hidden 64, 3 language layers), and measures the action precision rate PR and mIoU on the held-out
+**test** split (phantoms no training frame shows), decoded as served (``QwenVLBackend`` +
+``evaluate_backend``, grammar-constrained), for:
 
 * the majority-class baseline: the train split's most frequent action for every frame (and, as the
   stronger prior, the most frequent action of each frame's task);
-* the tiny checkpoint before training;
+* the checkpoint before training;
 * after Stage I (``training.sft.train_sft``, ``configs/train/tiny.toml``);
 * after Stage II (``training.grpo.train_grpo`` from the SFT adapter).
 
-Each trained adapter is packed into a registry in the work folder and evaluated loaded from there,
-the way the server loads it. Results go to stdout and ``--out`` (JSON). Wall and CPU times are this
-process's; the machine may be shared, so they are indications.
+Steps: as many as fit in ``--budget-minutes`` (default 60), ``--sft-share`` of it for SFT and the rest
+for GRPO (``max_seconds`` of each stage; the step counts reached are reported). GRPO samples at a
+temperature where the action term carries a signal: before it runs, ``probe_temperatures`` samples
+groups from the SFT adapter at each of ``--temperatures`` and the lowest one where at least half the
+samples parse and at least ``--action-signal`` of the groups hold differing actions is taken (else the
+one with the most signal). The gain of each reward term (R_bbox, R_act, R_fmt: eq. 4–7) over the run is
+its mean over the last tenth of the steps minus the first tenth, from GRPO's metrics log.
+
+Each trained adapter is packed into a registry in the work folder (``<work>/registry``, versions
+``bilivla/sft`` and ``bilivla/grpo``: what ``bilivla eval`` serves for the closed-loop rows of Table 1)
+and evaluated loaded from there, the way the server loads it. Results go to stdout and ``--out``
+(JSON). Wall and CPU times are this process's; the machine may be shared (the load average is
+recorded at the start and the end), so they are indications.
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ import argparse
 import json
 import logging
 import os
+import statistics
 import tempfile
 import time
 from collections import Counter
@@ -38,7 +51,7 @@ from model_server.decision_schema import format_decision
 from model_server.registry import Registry, backend_options, verify
 from services.domain import Box, Stage
 from training.common import PackTarget, load_recipe
-from training.grpo import train_grpo
+from training.grpo import probe_temperatures, train_grpo
 from training.sft import train_sft
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,17 +89,47 @@ def evaluate_version(registry: Path, ref: str, dataset: Path) -> dict[str, Any]:
     return evaluate_backend(backend, dataset, HELD_OUT)["total"]
 
 
+def choose_temperature(probe: list[dict[str, float]], action_signal: float) -> float:
+    """The lowest probed temperature where half the samples parse and ``action_signal`` of the groups
+    hold differing actions; else the one with the most parsed action signal."""
+    for row in sorted(probe, key=lambda r: r["temperature"]):
+        if row["format"] >= 0.5 and row["groups_with_action_signal"] >= action_signal:
+            return row["temperature"]
+    return max(probe, key=lambda r: r["format"] * r["groups_with_action_signal"])["temperature"]
+
+
+def term_gains(metrics_path: Path) -> dict[str, Any]:
+    """Per reward term, its mean over the first and the last tenth of GRPO's steps (at least 3 each)."""
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r.get("kind") == "train" and "reward_bbox" in r]
+    if not train:
+        return {}
+    n = max(3, len(train) // 10)
+    out: dict[str, Any] = {"steps": len(train), "window": n}
+    for term in ("reward_bbox", "reward_action", "reward_format", "reward", "groups_with_action_signal"):
+        first = statistics.fmean(r[term] for r in train[:n])
+        last = statistics.fmean(r[term] for r in train[-n:])
+        out[term] = {"first": round(first, 4), "last": round(last, 4), "gain": round(last - first, 4)}
+    return out
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     work = Path(args.work or tempfile.mkdtemp(prefix="bilivla-learning-"))
     work.mkdir(parents=True, exist_ok=True)
     dataset = Path(args.data) if args.data else work / "dataset"
     started = time.perf_counter()
+    load_start = os.getloadavg()
     if not (dataset / "train.jsonl").is_file():
-        generate(dataset, size=args.size, seed=args.seed, workers=args.workers)
+        generate(dataset, size=args.size, seed=args.seed, workers=args.workers, difficulty=args.difficulty)
     base = work / "base"
     if not (base / "config.json").is_file():
-        init_tiny(base, seed=args.seed)
+        init_tiny(base, seed=args.seed, scale=args.scale)
+    budget_s = 60.0 * args.budget_minutes
     overrides: dict[str, Any] = {"sft.seed": args.seed, "grpo.seed": args.seed}
+    if budget_s:
+        overrides |= {"sft.max_steps": 100_000, "grpo.max_steps": 100_000}
+        overrides |= {"sft.eval_steps": 250, "sft.save_steps": 100_000, "grpo.eval_steps": 100_000}
+        overrides |= {"grpo.save_steps": 100_000, "sft.max_seconds": budget_s * args.sft_share}
     if args.sft_steps:
         overrides["sft.max_steps"] = args.sft_steps
     if args.grpo_steps:
@@ -103,8 +146,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     sft_seconds, sft_cpu_seconds = time.perf_counter() - sft_started, time.process_time() - sft_cpu
     after_sft = evaluate_version(registry, sft.version, dataset)
 
+    probe = probe_temperatures(base, sft.adapter_dir, dataset, recipe, args.temperatures)
+    temperature = choose_temperature(probe, args.action_signal)
+    grpo_overrides = {**overrides, "grpo.temperature": temperature}
+    if budget_s:
+        grpo_overrides["grpo.max_seconds"] = max(60.0, budget_s - (time.perf_counter() - sft_started))
+    grpo_recipe = load_recipe(args.config, grpo_overrides)
     grpo_started, grpo_cpu = time.perf_counter(), time.process_time()
-    grpo = train_grpo(base, sft.adapter_dir, dataset, work / "grpo", recipe, PackTarget(registry, "bilivla", "grpo"))
+    grpo = train_grpo(
+        base, sft.adapter_dir, dataset, work / "grpo", grpo_recipe, PackTarget(registry, "bilivla", "grpo")
+    )
     grpo_seconds, grpo_cpu_seconds = time.perf_counter() - grpo_started, time.process_time() - grpo_cpu
     after_grpo = evaluate_version(registry, grpo.version, dataset)
 
@@ -112,11 +163,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         return {"pr": total["pr"], "miou": total["miou"], "format_failures": total["format_failures"]}
 
     return {
+        "load_average": {"start": [round(v, 2) for v in load_start], "end": [round(v, 2) for v in os.getloadavg()]},
+        "model": {"scale": args.scale, "base": str(base)},
+        "budget_minutes": args.budget_minutes,
         "dataset": {
             "path": str(dataset),
             "size": args.size,
+            "difficulty": args.difficulty,
             "frames": {s: len(load_records(dataset, s)) for s in ("train", "validation", HELD_OUT)},
         },
+        "registry": str(registry),
+        "temperature_probe": probe,
+        "grpo_temperature": temperature,
+        "grpo_term_gains": term_gains(work / "grpo" / "metrics.jsonl"),
         "held_out_split": HELD_OUT,
         "config": str(args.config),
         "majority_action": baselines["majority_action"],
@@ -154,6 +213,21 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "train" / "tiny.toml")
     parser.add_argument("--data", help="An existing dataset folder (default: generate one in the work folder).")
     parser.add_argument("--size", type=float, default=0.1, help="Dataset size (1.0: the paper's 10k frames).")
+    parser.add_argument("--difficulty", default="default", help="Phantom difficulty of the generated dataset.")
+    parser.add_argument("--scale", type=int, default=2, help="Model size (tiny_qwen._config): 1 the tests' model.")
+    parser.add_argument(
+        "--budget-minutes", type=float, default=60.0, help="Training time for SFT + GRPO (0: the config's steps)."
+    )
+    parser.add_argument("--sft-share", type=float, default=0.6, help="Share of the budget for SFT.")
+    parser.add_argument(
+        "--temperatures",
+        type=lambda text: [float(v) for v in text.split(",")],
+        default=[0.01, 0.3, 0.7, 1.0],
+        help="Sampling temperatures probed for GRPO (comma-separated).",
+    )
+    parser.add_argument(
+        "--action-signal", type=float, default=0.3, help="Share of groups with differing actions GRPO needs."
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="Dataset generation processes.")
     parser.add_argument("--sft-steps", type=int, default=0, help="Override sft.max_steps of the config.")
@@ -175,7 +249,11 @@ def main() -> None:
     print(f"held-out split {HELD_OUT!r}: {report['dataset']['frames'][HELD_OUT]} frames")
     for label, row in rows:
         print(f"  {label:<40} PR {100 * row['pr']:6.2f} %   mIoU {row['miou']:.4f}   failures {row['format_failures']}")
-    print(f"total wall time {report['wall_s']} s; report in {args.out}")
+    print(f"GRPO temperature {report['grpo_temperature']} (probe: {report['temperature_probe']})")
+    for term, gain in report["grpo_term_gains"].items():
+        if isinstance(gain, dict):
+            print(f"  {term:<28} first {gain['first']:.4f}  last {gain['last']:.4f}  gain {gain['gain']:+.4f}")
+    print(f"load average {report['load_average']}; total wall time {report['wall_s']} s; report in {args.out}")
 
 
 if __name__ == "__main__":

@@ -116,6 +116,9 @@ class SFTSettings:
     train_frames: int = 0
     # DataLoader worker processes (frames are read and encoded in the collator).
     dataloader_workers: int = 0
+    # Stop after this many seconds of training, at the end of a step (0: run max_steps). The schedule
+    # stays the one of max_steps: a budget cuts it short (a benchmark's "as many steps as fit").
+    max_seconds: float = 0.0
     seed: int = 0
 
     def validate(self) -> None:
@@ -166,6 +169,9 @@ class GRPOSettings:
     logging_steps: int = 1
     eval_frames: int = 0
     train_frames: int = 0
+    # Stop after this many seconds of training, at the end of a step (0: run max_steps); the schedule
+    # stays the one of max_steps.
+    max_seconds: float = 0.0
     seed: int = 0
 
     def validate(self) -> None:

@@ -41,7 +41,7 @@ import logging
 import random
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -254,6 +254,44 @@ def _frames(rows: list[dict[str, Any]], seed: int) -> Iterator[dict[str, Any]]:
         yield from order
 
 
+def probe_temperatures(
+    model_dir: str | Path,
+    adapter_dir: str | Path,
+    dataset_dir: str | Path,
+    recipe: TrainRecipe,
+    temperatures: Sequence[float],
+    frames: int = 12,
+) -> list[dict[str, float]]:
+    """At each temperature, ``frames`` train frames' groups of K samples from the adapter, as GRPO
+    draws them: the share of samples that parse (R_fmt), the mean action and box terms, and the share of
+    groups whose actions differ (the action term carries a learning signal only there). A GRPO run
+    should sample where both the parse rate and that share are high enough to learn from."""
+    model_dir, adapter_dir, dataset_dir = Path(model_dir), Path(adapter_dir), Path(dataset_dir)
+    settings = recipe.grpo
+    rows = load_rows(dataset_dir, TRAIN_SPLIT, settings.train_frames)
+    backend = load_policy(model_dir, recipe.runtime)
+    policy = _Policy(backend, adapter_dir, settings)
+    prefix = forced_prefix(backend)
+    order = _frames(rows, settings.seed)
+    chosen = [next(order) for _ in range(frames)]
+    out = []
+    for temperature in temperatures:
+        probe = replace(settings, temperature=temperature)
+        groups = [sample_group(policy, dataset_dir, row, probe, prefix)[0] for row in chosen]
+        rewards = torch.cat([g.rewards for g in groups])
+        out.append(
+            {
+                "temperature": temperature,
+                "format": float(rewards[:, 2].mean()),
+                "action": float(rewards[:, 1].mean()),
+                "bbox": float(rewards[:, 0].mean()),
+                "groups_with_action_signal": sum(int(g.rewards[:, 1].std() > 0) for g in groups) / len(groups),
+            }
+        )
+        log.info("temperature %.2f: %s", temperature, out[-1])
+    return out
+
+
 def train_grpo(
     model_dir: str | Path,
     adapter_dir: str | Path,
@@ -321,6 +359,8 @@ def train_grpo(
             "reward_format": float(rewards[:, 2].mean()),
             "reward_std_in_group": float(torch.stack([g.rewards.sum(1).std() for g in groups]).mean()),
             "groups_without_signal": sum(int(g.rewards.sum(1).std() == 0) for g in groups) / len(groups),
+            # Where the sampled actions of a group differ, the action term gives GRPO something to learn.
+            "groups_with_action_signal": sum(int(g.rewards[:, 1].std() > 0) for g in groups) / len(groups),
             "completion_tokens": tokens / (len(groups) * settings.num_generations),
             "kl": kl_sum,
             "clip_fraction": clip_sum,
@@ -343,6 +383,9 @@ def train_grpo(
         if step % settings.save_steps == 0 and step != settings.max_steps:
             policy.model.save_pretrained(str(out / "checkpoints" / f"checkpoint-{step}"), selected_adapters=[POLICY])
         result.steps = step
+        if settings.max_seconds and time.perf_counter() - started >= settings.max_seconds:
+            log.info("GRPO: the %.0f s budget is spent after %d steps", settings.max_seconds, step)
+            break
     progress.close()
     policy.model.save_pretrained(str(result.adapter_dir), selected_adapters=[POLICY])
     notes = (
@@ -366,4 +409,4 @@ def train_grpo(
     return result
 
 
-__all__ = ["GRPOResult", "Group", "grpo_loss", "sample_group", "train_grpo"]
+__all__ = ["GRPOResult", "Group", "grpo_loss", "probe_temperatures", "sample_group", "train_grpo"]

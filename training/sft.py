@@ -74,7 +74,13 @@ class SFTResult(StageResult):
 
 
 def _callbacks(
-    backend: Any, model: Any, dataset_dir: Path, limit: int, metrics_log: MetricsLog, result: SFTResult
+    backend: Any,
+    model: Any,
+    dataset_dir: Path,
+    limit: int,
+    metrics_log: MetricsLog,
+    result: SFTResult,
+    max_seconds: float = 0.0,
 ) -> Any:
     from transformers import TrainerCallback
 
@@ -97,7 +103,18 @@ def _callbacks(
                 result.losses.append(float(logs["loss"]))
             metrics_log.write("eval" if "eval_loss" in logs else "train", state.global_step, logs)
 
-    return [OfflineMetrics(), LogLines()]
+    class Budget(TrainerCallback):
+        """Stops at the end of the step that passes ``max_seconds`` (``SFTSettings.max_seconds``)."""
+
+        def __init__(self, max_seconds: float) -> None:
+            self.max_seconds, self.began = max_seconds, time.perf_counter()
+
+        def on_step_end(self, args: Any, state: Any, control: Any, **_: Any) -> None:
+            if self.max_seconds and time.perf_counter() - self.began >= self.max_seconds:
+                log.info("SFT: the %.0f s budget is spent after %d steps", self.max_seconds, state.global_step)
+                control.should_training_stop = True
+
+    return [OfflineMetrics(), LogLines(), Budget(max_seconds)]
 
 
 def train_sft(
@@ -166,7 +183,7 @@ def train_sft(
         eval_dataset=Dataset.from_list(eval_rows),
         data_collator=DecisionCollator(backend, dataset_dir, settings.max_seq_length, vision),
         processing_class=backend.tokenizer,
-        callbacks=_callbacks(backend, model, dataset_dir, settings.eval_frames, metrics, result),
+        callbacks=_callbacks(backend, model, dataset_dir, settings.eval_frames, metrics, result, settings.max_seconds),
     )
     trainer.train()
     result.steps = int(trainer.state.global_step)

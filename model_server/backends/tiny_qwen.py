@@ -129,21 +129,25 @@ def padded_vocabulary(tokenizer: Any) -> int:
     return QWEN_VOCAB_ROWS if VOCAB_SIZE + len(SPECIAL_TOKENS) < len(tokenizer) <= QWEN_VOCAB_ROWS else len(tokenizer)
 
 
-def _config(tokenizer: Any) -> Qwen3VLConfig:
+def _config(tokenizer: Any, scale: int = 1) -> Qwen3VLConfig:
+    """The tiny config; ``scale`` widens it (hidden 32·scale, head_dim 8·scale) and adds a language
+    layer per step (2 + scale − 1): scale 2 is the learning benchmark's "somewhat larger" model."""
+    if scale < 1:
+        raise ValueError(f"scale must be at least 1, not {scale}")
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in SPECIAL_TOKENS}
     text = {
         "vocab_size": padded_vocabulary(tokenizer),
-        "hidden_size": 32,
-        "intermediate_size": 64,
-        "num_hidden_layers": 2,
+        "hidden_size": 32 * scale,
+        "intermediate_size": 64 * scale,
+        "num_hidden_layers": 1 + scale,
         "num_attention_heads": 4,
         "num_key_value_heads": 2,
-        "head_dim": 8,
+        "head_dim": 8 * scale,
         "max_position_embeddings": 4096,
         "rope_parameters": {
             "rope_type": "default",
             "rope_theta": 5_000_000.0,
-            "mrope_section": [2, 1, 1],
+            "mrope_section": [2 * scale, scale, scale],  # sums to head_dim / 2
             "mrope_interleaved": True,
         },
         "tie_word_embeddings": False,
@@ -152,13 +156,13 @@ def _config(tokenizer: Any) -> Qwen3VLConfig:
     }
     vision = {
         "depth": 2,
-        "hidden_size": 32,
-        "intermediate_size": 64,
+        "hidden_size": 32 * scale,
+        "intermediate_size": 64 * scale,
         "num_heads": 4,
         "patch_size": 16,
         "spatial_merge_size": 2,
         "temporal_patch_size": 2,
-        "out_hidden_size": 32,
+        "out_hidden_size": 32 * scale,  # = the text hidden size
         "num_position_embeddings": 2304,
         "deepstack_visual_indexes": [1],
     }
@@ -174,16 +178,21 @@ def _config(tokenizer: Any) -> Qwen3VLConfig:
 
 
 def init_tiny(
-    out_dir: str | Path, adapter_dir: str | Path | None = None, seed: int = 0, tokenizer_dir: str | Path | None = None
+    out_dir: str | Path,
+    adapter_dir: str | Path | None = None,
+    seed: int = 0,
+    tokenizer_dir: str | Path | None = None,
+    scale: int = 1,
 ) -> None:
     """Write a tiny random Qwen3-VL checkpoint to ``out_dir`` (and a LoRA adapter to ``adapter_dir``).
     With ``tokenizer_dir`` it uses that tokenizer (``real_tokenizer``) and its vocabulary instead of the
-    640-token one trained here: the same model at Qwen3's real vocabulary (embeddings 151,936 × 32)."""
+    640-token one trained here: the same model at Qwen3's real vocabulary (embeddings 151,936 × 32);
+    ``scale`` > 1 a somewhat larger one (``_config``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     tokenizer = real_tokenizer(tokenizer_dir) if tokenizer_dir is not None else _tokenizer(seed)
-    model = Qwen3VLForConditionalGeneration(_config(tokenizer)).eval()
+    model = Qwen3VLForConditionalGeneration(_config(tokenizer, scale)).eval()
     model.generation_config.eos_token_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
     model.generation_config.pad_token_id = tokenizer.pad_token_id
     model.save_pretrained(out, safe_serialization=True)

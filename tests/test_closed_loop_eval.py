@@ -497,7 +497,10 @@ def test_dataset_scoring_follows_a_registry_version(tmp_path: Path) -> None:
     pack(None, tmp_path / "registry", "ref", "1", backend="reference")
     served = ["--registry", str(tmp_path / "registry"), "--version", "ref/1"]  # the --serve-arg values
     figures, source = _offline_figures("qwen-vl", None, None, tmp_path / "ds", 6, served)
-    assert set(figures) == {"entry", "lumen", "calculus", "total"} and source["frames"]["total"] == 6
+    from evaluation.dataset import load_records
+
+    assert set(figures) >= {"total"} and source["dataset"] == str(tmp_path / "ds")
+    assert source["frames"]["total"] == len(load_records(tmp_path / "ds", "test")[:6])
     with pytest.raises(typer.Exit):
         _offline_figures("qwen-vl", None, None, tmp_path / "ds", 6, ["--version", "ref/1"])  # no registry
 

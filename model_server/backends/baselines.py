@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import time
 from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
@@ -96,7 +97,7 @@ class OracleBackend(Backend):
 
     name = "oracle"
 
-    def __init__(self, zenoh: Any = None, timeout_s: float = 0.15, rule: RuleConfig | None = None) -> None:
+    def __init__(self, zenoh: Any = None, timeout_s: float = 0.3, rule: RuleConfig | None = None) -> None:
         self.zenoh_config, self.timeout_s, self.rule = zenoh, timeout_s, rule or RuleConfig()
         self._session: Any = None
         self._info = _info("oracle-ground-truth (evaluation only)", {"rule": self.rule.__repr__()})
@@ -135,18 +136,23 @@ class OracleBackend(Backend):
             return BackendResult(ok=False, error="oracle: the request names no cart (no simulator to ask)")
         # The frame's id in the simulator's ring (the Observation's frame_id); its capture stamp otherwise.
         which = (
-            {"frame_id": str(request.frame_id)}
-            if request.frame_id
-            else {"capture_ns": str(request.capture_mono_ns)}
+            {"frame_id": str(request.frame_id)} if request.frame_id else {"capture_ns": str(request.capture_mono_ns)}
         )
         selector = zenoh.Selector(keys.sim_frame_truth(request.cart_id), zenoh.Parameters(which))
-        truth = None
-        for reply in self._session.get(selector, timeout=self.timeout_s):
-            if reply.ok is not None:
-                truth = pb.SimTruth.FromString(reply.ok.payload.to_bytes())
-                break
+        truth, why = None, "no reply (not a simulated cart?)"
+        # Asked again while the budget lasts: measured at load 10, the first query of a trial (the
+        # queryable just declared) went unanswered and its fallback retreat cost the trial.
+        deadline = time.monotonic() + self.timeout_s
+        while truth is None and time.monotonic() < deadline:
+            for reply in self._session.get(selector, timeout=max(0.01, deadline - time.monotonic())):
+                if reply.ok is not None:
+                    truth = pb.SimTruth.FromString(reply.ok.payload.to_bytes())
+                    break
+                why = reply.err.payload.to_string() if reply.err is not None else why
+            if truth is None:
+                time.sleep(0.02)
         if truth is None:
-            return BackendResult(ok=False, error="oracle: no ground truth for this frame (not a simulated cart?)")
+            return BackendResult(ok=False, error=f"oracle: no ground truth for this frame: {why}")
         boxes = {PB_TO_TARGET[b.target]: box_from_pb(b.bbox) for b in truth.boxes if b.target in PB_TO_TARGET}
         height, width = request.image.shape[:2]
         decision = decide(

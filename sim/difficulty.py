@@ -32,7 +32,11 @@ The groups, and where each acts:
   sensor noise.
 
 ``start_constant_action_fails``: start poses are drawn again until driving forward alone from them
-fails the task (sim.phantom.Phantom.start_joints).
+fails the task (sim.phantom.Phantom.start_joints). ``start_retreat_clear_steps``: and (entry and lumen) until
+that many backward steps from them stay clear of wall contact, so that the supervisor's fallback (a retreat on
+a failed or late decision) cannot push a bent tip into the wall it then cannot retreat from (measured
+on seed 1707: 2 of 6 entry starts turned into a wall contact that backward kept, and an oracle trial
+latched its fault after 4 retreats).
 
 Presets (``PRESETS``): ``easy`` is the phantom as it was before these parameters existed (every
 effect off; the demo's default), ``default`` the evaluation's, ``hard`` stronger still. ``preset``
@@ -162,6 +166,8 @@ class Difficulty:
     image: ImageDifficulty = field(default_factory=ImageDifficulty)
     # Redraw a start pose while driving forward alone from it would succeed (entry and lumen).
     start_constant_action_fails: bool = False
+    # Redraw a start pose while this many backward steps from it meet wall contact (0: not checked).
+    start_retreat_clear_steps: int = 0
 
 
 EASY = Difficulty("easy")
@@ -201,6 +207,7 @@ DEFAULT = Difficulty(
         noise_sigma=(2.0, 5.0),
     ),
     start_constant_action_fails=True,
+    start_retreat_clear_steps=4,
 )
 
 HARD = Difficulty(
@@ -236,6 +243,7 @@ HARD = Difficulty(
         noise_sigma=(4.0, 8.0),
     ),
     start_constant_action_fails=True,
+    start_retreat_clear_steps=4,
 )
 
 PRESETS: dict[str, Difficulty] = {d.name: d for d in (EASY, DEFAULT, HARD)}
@@ -469,5 +477,8 @@ def describe(difficulty: Difficulty) -> dict[str, dict[str, object]]:
         value = getattr(difficulty, group.name)
         if hasattr(value, "__dataclass_fields__"):
             out[group.name] = {f.name: getattr(value, f.name) for f in fields(value)}
-    out["start"] = {"constant_action_fails": difficulty.start_constant_action_fails}
+    out["start"] = {
+        "constant_action_fails": difficulty.start_constant_action_fails,
+        "retreat_clear_steps": difficulty.start_retreat_clear_steps,
+    }
     return out

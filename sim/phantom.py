@@ -201,9 +201,9 @@ class Phantom:
         entry: 20–30 mm before the papilla, bent so that it is visible off-centre; lumen: 2–5 mm inside
         the orifice, the calculus not yet discovered; calculus: 13–21 mm before the stone (7–15 mm
         after 40 tries, where it stays hidden farther off), which is visible off-centre. None of them
-        is in wall contact; where the difficulty asks for it (``start_constant_action_fails``) and
-        ``check_forward`` (a dataset need not pay for it), driving forward alone from an entry or
-        lumen start fails.
+        is in wall contact; where the difficulty asks for it (``start_constant_action_fails``,
+        ``start_retreat_clear_steps``) and ``check_forward`` (a dataset need not pay for it), driving
+        forward alone from an entry or lumen start fails and the fallback's retreats from it stay clear.
         """
         a, scope = self.anatomy, self.config.scope
         fallback: Joints | None = None
@@ -234,6 +234,9 @@ class Phantom:
                 continue
             if stage is Stage.CALCULUS_LOCALISATION and truth.calculus_centred:
                 continue
+            steps = self.difficulty.start_retreat_clear_steps if stage is not Stage.CALCULUS_LOCALISATION else 0
+            if check_forward and not self.retreat_stays_clear(joints, steps):
+                continue  # in the duct a retreat meets the wall near any start (where the duct holds it)
             checks += self.difficulty.start_constant_action_fails and check_forward
             if checks <= self.config.constant_check_starts and self.forward_succeeds(stage, joints):
                 continue
@@ -241,6 +244,19 @@ class Phantom:
         if fallback is None:
             raise RuntimeError(f"phantom seed {self.seed}: no start pose for {stage.label} without wall contact")
         return fallback
+
+    def retreat_stays_clear(self, start: Joints, steps: int) -> bool:
+        """Whether ``steps`` backward steps from ``start`` (the mechanics included, the duodenum
+        moving, one step every 0.5 s) meet no wall contact (rendered: contact is what the view shows)."""
+        tip = self.tip()
+        placed = tip.place(start)
+        commanded = start
+        for k in range(steps):
+            commanded = commanded - Joints(0.0, 0.0, 0.4)  # KinematicsConfig.insertion_step_rad: backward
+            placed = tip.move(commanded)
+            if self.observe(placed, 0.5 * (k + 1)).truth.wall_contact:
+                return False
+        return True
 
     def forward_succeeds(self, stage: Stage, start: Joints) -> bool:
         """Whether inserting alone from ``start`` (the mechanics included, the duodenum still) meets

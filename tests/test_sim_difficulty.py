@@ -235,6 +235,8 @@ def test_start_poses_from_which_driving_forward_alone_fails(seed: int) -> None:
         assert not ph.forward_succeeds(stage, start), stage
         truth = ph.observe(ph.tip().place(start)).truth
         assert not truth.wall_contact and truth.box(stage.target) is not None
+        # The supervisor's fallback retreats from there (a failed first decision) stay clear of the wall.
+        assert ph.retreat_stays_clear(start, ph.difficulty.start_retreat_clear_steps), stage
     assert not ph.forward_succeeds(Stage.CALCULUS_LOCALISATION, Joints()), "forward is never a stop"
 
 

@@ -644,7 +644,9 @@ def run_eval(
             continue
         if progress:
             print(f"baseline {name} …", flush=True)
-        run = run_closed_loop(name, args, tasks, trials, max_steps, seed, step_hz, out / "baselines" / name, **options)
+        # Each baseline's router on a free port: the evaluated run's, just closed, may still hold its own.
+        free = {**options, "router_port": 0}
+        run = run_closed_loop(name, args, tasks, trials, max_steps, seed, step_hz, out / "baselines" / name, **free)
         others.append(_baseline_row(name, run, dataset, limit))
     others += list(beside)
     return result, write_report(result, out, figures, source=source, others=others), others
@@ -773,7 +775,12 @@ def eval_command(
         typer.Option("--beside", help="results.json of an earlier run (same protocol) whose rows stand beside."),
     ] = None,
     router_port: Annotated[
-        int, typer.Option("--router-port", help="Router port on 127.0.0.1 (0: a free one; refused if taken).")
+        int,
+        typer.Option(
+            "--router-port",
+            help="Router port on 127.0.0.1 of the evaluated run (0: a free one; refused if taken); "
+            "the baselines take free ones.",
+        ),
     ] = 0,
     infra_retries: Annotated[
         int,

@@ -84,6 +84,6 @@ def test_a_cart_config_without_its_devices_is_refused(tmp_path: Path, toml: str,
 
 def test_sim_start_needs_sim() -> None:
     out = bilivla("edge", "--sim-start", "lumen")
-    assert out.returncode == 2 and "--sim-start and --sim-start-seed need --sim" in out.stderr
+    assert out.returncode == 2 and "--sim-start, --sim-start-seed and --sim-difficulty need --sim" in out.stderr
     out = bilivla("edge", "--sim", "--sim-start", "lumin")
     assert out.returncode == 2 and "Did you mean 'lumen'" in out.stderr

@@ -286,7 +286,11 @@ def test_short_closed_loop_run_and_its_report(tmp_path: Path) -> None:
     # host must not latch a stale-camera fault here (the product default is 0.2 s).
     patient = {"camera.max_frame_age_s": 1.0}
     tasks = ["entry", "lumen", "calculus"]
-    result = run_closed_loop("reference", [], tasks, 1, max_steps, 3, 5.0, tmp_path, edge_overrides=patient)
+    # The easy phantom: on the default one the reference may latch a wall-contact fault (seed 3's entry
+    # did at load 14), a trial's legitimate end but not the bookkeeping this checks.
+    result = run_closed_loop(
+        "reference", [], tasks, 1, max_steps, 3, 5.0, tmp_path, edge_overrides=patient, difficulty="easy"
+    )
     assert [(r.task, r.trial) for r in result.records] == [("entry", 0), ("lumen", 0), ("calculus", 0)]
     for r in result.records:
         assert not r.infrastructure, r.end_reason
@@ -433,7 +437,10 @@ def test_bilivla_eval_scores_a_dataset_and_runs_the_loop(tmp_path: Path) -> None
     # The report says which dataset and how many test frames stand behind mIoU / PR, and the rate.
     source = results["offline_source"]
     assert source["dataset"] == str(tmp_path / "ds") and source["split"] == "test"
-    assert source["frames"]["total"] == 12 == sum(source["frames"][t] for t in ("entry", "lumen", "calculus"))
+    from evaluation.dataset import load_records
+
+    scored = len(load_records(tmp_path / "ds", "test")[:12])  # --limit 12 of a 10 % test split of 100 frames
+    assert source["frames"]["total"] == scored == sum(source["frames"][t] for t in ("entry", "lumen", "calculus"))
     assert results["protocol"]["step_hz"] == 2.0 and results["protocol"]["difficulty"] == "default"
     report = (tmp_path / "out" / "report.md").read_text()
     assert f"`{tmp_path / 'ds'}` (test split)" in report and "not the paper's 2 Hz" not in report

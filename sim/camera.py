@@ -9,9 +9,9 @@ phantom's clock has moved on by ``motion_step_s``; otherwise it re-emits the cac
 fresh sensor noise (the phantom's ``noise_sigma``), as a real camera does at 30 FPS in front of a
 still scene. A move between two renders smears the picture (motion blur) by what the view moved.
 
-The phantom's ground truth of the latest rendered view is kept for the simulator's own success
-checks (``truth``), and of each emitted frame by its capture time (``truth_at``, for the
-evaluation's oracle through the simulator's truth key); the edge never sees either.
+The phantom's ground truth of the latest rendered view is kept (``truth``) for the simulator's own
+success checks and for ``bilivla sim``, which keeps each frame's by its ring frame id (``apps.sim``);
+the edge never sees it.
 
 The drives power up at zero; ``origin`` is where zero sits in the phantom, i.e. where the operator
 placed the scope before homing (``for_cart`` draws it as the paper's random start near the papilla).
@@ -25,22 +25,18 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from typing import Protocol
 
 import cv2
 import numpy as np
 
-from edge_agent.camera import CameraSource, CameraUnavailableError, Frame, register_camera_source
+from edge_agent.camera import CameraSource, CameraUnavailableError, register_camera_source
 from edge_agent.config import CameraConfig
 from services.domain import Joints, Stage
 from sim.anatomy import Pose
 from sim.phantom import GroundTruth, Phantom
 from sim.tip import TipPlacement
-
-# How many emitted frames' ground truth is kept for ``truth_at`` (3 s at 30 FPS).
-_FRAME_TRUTHS = 90
 
 PoseSource = Callable[[], Joints]
 
@@ -78,7 +74,6 @@ class SimCamera(CameraSource):
         self._clock0 = time.monotonic()
         self._rendered_t: float | None = None
         self._rendered_pose: tuple[np.ndarray, np.ndarray] | None = None
-        self._frame_truths: deque[tuple[int, GroundTruth]] = deque(maxlen=_FRAME_TRUTHS)
         self._rng = np.random.default_rng(seed)
         self._noise: list[tuple[np.ndarray, np.ndarray]] = []
         self._noise_at = 0
@@ -88,7 +83,6 @@ class SimCamera(CameraSource):
         self._joints: Joints | None = None
         self._state_lock = threading.Lock()
         self.renders = 0  # how many times the phantom was rendered (the rest were re-emitted)
-        self.add_listener(self._note_truth)
 
     @classmethod
     def for_cart(
@@ -123,24 +117,6 @@ class SimCamera(CameraSource):
         """Where the tip really was for the latest frame (None before the first frame)."""
         with self._state_lock:
             return self._placement
-
-    def truth_at(self, capture_mono_ns: int) -> GroundTruth | None:
-        """Ground truth of the frame captured at ``capture_mono_ns`` (``Frame.captured_mono`` in ns,
-        as an Observation carries it): that frame's, else the latest one before it within the kept
-        frames; None when it is older than those or newer than any."""
-        with self._state_lock:
-            found = None
-            for captured, truth in self._frame_truths:
-                if captured > capture_mono_ns:
-                    break
-                found = truth
-            return found
-
-    def _note_truth(self, frame: Frame) -> None:
-        # Called in the capture thread right after ``_grab``: ``_truth`` is this frame's.
-        with self._state_lock:
-            if self._truth is not None:
-                self._frame_truths.append((int(frame.captured_mono * 1e9), self._truth))
 
     def _open(self) -> None:
         self._clock0 = time.monotonic()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -87,3 +88,12 @@ def test_sim_start_needs_sim() -> None:
     assert out.returncode == 2 and "--sim-start, --sim-start-seed and --sim-difficulty need --sim" in out.stderr
     out = bilivla("edge", "--sim", "--sim-start", "lumin")
     assert out.returncode == 2 and "Did you mean 'lumen'" in out.stderr
+
+
+def test_an_unknown_difficulty_is_refused_by_the_simulator_before_it_starts() -> None:
+    """The edge imports nothing of sim/, so `bilivla sim` (given --difficulty by SimOptions.argv) judges it."""
+    from apps.edge import SimOptions
+
+    assert SimOptions(difficulty="hard").argv()[-2:] == ["--difficulty", "hard"]
+    out = bilivla("sim", "--difficulty", "hrad", "--can-port", "0", "--ring", f"test-{os.getpid()}")
+    assert out.returncode == 2 and "unknown phantom difficulty 'hrad'" in out.stderr, out.stderr

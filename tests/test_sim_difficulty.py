@@ -296,7 +296,7 @@ def test_wall_contact_happens_and_the_rule_recovers_from_it() -> None:
 # ----------------------------------------------------------------------------------------- camera
 
 
-def test_the_camera_keeps_each_frames_truth_by_capture_time() -> None:
+def test_the_camera_renders_again_as_the_phantoms_clock_runs() -> None:
     ph = phantom(1)
     joints = [ph.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(1))]
     camera = SimCamera(ph, lambda: Joints(), origin=joints[0], fps=60.0, seed=1)
@@ -306,12 +306,8 @@ def test_the_camera_keeps_each_frames_truth_by_capture_time() -> None:
         deadline = time.monotonic() + 10.0
         while camera.renders < 3 and time.monotonic() < deadline:
             time.sleep(0.05)
-        frame = camera.read_latest(max_age_s=2.0)
-        ns = int(frame.captured_mono * 1e9)
-        truth = camera.truth_at(ns)
-        assert truth is not None
-        assert camera.truth_at(ns + 1) == truth, "the latest frame at or before the time asked"
-        assert camera.truth_at(0) is None, "older than every kept frame"
+        camera.read_latest(max_age_s=2.0)
+        assert camera.truth is not None
         assert camera.renders >= 3, "a moving duodenum is rendered again as the phantom's clock runs"
     finally:
         camera.stop()

@@ -1,6 +1,7 @@
 """`bilivla edge --sim` as processes: the simulator (`bilivla sim`) is the edge's child, the edge runs a
 cart's code on it (frame ring + socketcand) and has imported nothing of sim/, the simulator's ground
-truth pairs with the steps by frame id, a killed simulator is a latched fault on the edge (never
+truth pairs with the steps by frame id (and the frame-truth queryable of the evaluation's oracle answers
+by that id), the phantom's difficulty reaches the simulator, a killed simulator is a latched fault on the edge (never
 motion), and a killed edge takes its simulator with it."""
 
 from __future__ import annotations
@@ -58,6 +59,7 @@ class SimCart:
     link: CartLink
     watch: Watch
     metrics_port: int
+    session: zenoh.Session
 
     def sim_pid(self) -> int:
         found: list[int] = []
@@ -117,7 +119,8 @@ def sim_cart(stack: tuple[str, zenoh.Session], tmp_path: Path) -> Iterator[SimCa
         procs.start(
             "edge",
             [
-                "edge", "--sim", "--sim-seed", "7", "--cart-id", cart, "--connect", endpoint, "--step-hz", "5",
+                "edge", "--sim", "--sim-seed", "7", "--sim-difficulty", "easy", "--cart-id", cart,
+                "--connect", endpoint, "--step-hz", "5",
                 "--deadline", "0.15", "--metrics-port", str(metrics_port),
                 "--set", f"recorder.directory={tmp_path / 'recordings'}", *SIM_CAN_ARGS,
                 "--set", "camera.max_frame_age_s=0.5",
@@ -127,7 +130,7 @@ def sim_cart(stack: tuple[str, zenoh.Session], tmp_path: Path) -> Iterator[SimCa
         try:
             assert link.wait_alive(60), "the edge did not come up: " + (tmp_path / "logs" / "edge.log").read_text()
             assert link.wait_for(lambda s: s.server_alive, 30) is not None, "the edge does not see the server"
-            yield SimCart(procs, tmp_path / "logs" / "edge.log", link, watch, metrics_port)
+            yield SimCart(procs, tmp_path / "logs" / "edge.log", link, watch, metrics_port, session)
         finally:
             link.close()
             for sub in subs:
@@ -152,7 +155,7 @@ def test_the_edge_runs_a_carts_code_on_the_simulator_process(sim_cart: SimCart) 
     packages = loaded.split(", ")
     assert "edge_agent" in packages and "sim" not in packages, loaded
     # The edge's own code does not render: the phantom runs in the simulator's process.
-    assert f"bilivla.sim: simulator up (pid {sim_pid})" in log
+    assert f"bilivla.sim: simulator up (pid {sim_pid}): phantom seed 7 (easy difficulty)" in log
     # Every model step's ground truth is the frame it was decided on (frame ids of the ring).
     wait_for(lambda: len(sim_cart.watch.truths) >= 8, 10, "ground truth of the steps")
     with sim_cart.watch.lock:
@@ -162,6 +165,15 @@ def test_the_edge_runs_a_carts_code_on_the_simulator_process(sim_cart: SimCart) 
     assert all(e.frame_id > 0 and t.frame_id == e.frame_id for e, t in paired), [
         (e.frame_id, t.frame_id) for e, t in paired
     ]
+    # The oracle's question across the process boundary: that frame's truth by the ring's frame id is
+    # the step's; a frame id the simulator never wrote is an error reply, not another frame's truth.
+    for e, t in paired[-3:]:
+        replies = list(sim_cart.session.get(f"{keys.sim_frame_truth(e.cart_id)}?frame_id={e.frame_id}", timeout=5))
+        assert len(replies) == 1 and replies[0].ok is not None, [r.err for r in replies]
+        asked = pb.SimTruth.FromString(replies[0].ok.payload.to_bytes())
+        assert (asked.frame_id, list(asked.boxes), asked.wall_contact) == (t.frame_id, list(t.boxes), t.wall_contact)
+    (unkept,) = sim_cart.session.get(f"{keys.sim_frame_truth(paired[0][0].cart_id)}?frame_id=999999999", timeout=5)
+    assert unkept.ok is None and unkept.err is not None and b"no ground truth kept" in unkept.err.payload.to_bytes()
 
     # A killed edge takes its simulator with it (it is in a process group of its own: the simulator
     # watches its parent), and the ring is gone.

@@ -132,9 +132,13 @@ def test_killing_a_server_mid_run_moves_the_pool_to_the_other(
     assert len(misses) <= 1, [(m.seq, pb.FallbackReason.Name(m.reason), m.decision_latency_s) for m in misses]
     assert final_mode in ("autonomous", "fallback"), final_mode
     if in_flight is not None:
-        # The request the kill caught was either a miss or answered by the server just before it died.
+        # The request the kill caught was a miss, answered by the server just before it died, or (the
+        # query ended without any reply while enough of the deadline was left) asked once more and
+        # answered by the survivor: then the retry is counted.
         (caught,) = [m for m in log.model_steps() if m.seq == in_flight[1]]
-        assert caught.reason in MISSES or caught.decision.timings.server_id == serving
+        answered_by = caught.decision.timings.server_id
+        retries = edge.process.registry.get_sample_value("bilivla_edge_request_retries_total") or 0.0
+        assert caught.reason in MISSES or answered_by == serving or (answered_by == survivor and retries >= 1)
     assert all(m.mode != pb.MODE_FAULT for _, m in log.messages)
 
     # Nothing moved on a stale decision: every executed model action echoes its own request,

@@ -73,8 +73,12 @@ class SimEdge:
         }
         settings.update(overrides)
         self.config = load(None, EdgeConfig, settings)
-        # The edge's threads at the edge process's own priority (apps.edge.run_edge), not at this one's.
-        with edge_priority():
+        # Unlike the edge process, this one also runs the simulator (renderer, drives) and the test:
+        # its threads stay at normal priority. With the edge's threads at SCHED_FIFO here and the test's
+        # own thread not, test_failover latched "camera stale" (950 ms) in 3 of 6 runs of the file at
+        # load 2-4, and 0 of 4 with no real-time thread; the test thread at SCHED_FIFO as well made the
+        # drives lose the heartbeat instead (4 of 8). The drive tests (conftest.edge_threads) keep it.
+        with edge_priority(realtime=False):
             self.session = open_session(self.config.zenoh)
             self.recorder = Recorder()
             self.cart = SimulatedCart(self.config.can)

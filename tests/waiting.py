@@ -49,16 +49,17 @@ HOST_STALL_S = 0.12
 
 
 @contextlib.contextmanager
-def edge_priority() -> Iterator[None]:
+def edge_priority(realtime: bool = True) -> Iterator[None]:
     """Run the calling thread, and every thread it starts meanwhile, as the edge process runs its own
     (apps.edge.run_edge: SCHED_FIFO at ``EdgeConfig.process_realtime_priority``, the objects of start-up
     frozen), then restore it. Where the OS refuses, nothing changes and the refusal is logged
-    (services.realtime)."""
+    (services.realtime). ``realtime=False``: only the objects frozen, the threads at normal priority."""
     from edge_agent.config import EdgeConfig
     from services.realtime import freeze_startup_objects, make_current_thread_realtime
 
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    make_current_thread_realtime(EdgeConfig.process_realtime_priority, "the test's edge threads")
+    if realtime:
+        make_current_thread_realtime(EdgeConfig.process_realtime_priority, "the test's edge threads")
     freeze_startup_objects()  # the test process's objects too: the collector would pause over them
     try:
         yield

@@ -182,7 +182,13 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
             status = stack.admin(pb.MODEL_OP_ACTIVATE, version=step, force=True)
         assert status.ok, status.error
         swaps.append((started, time.monotonic(), f"{status.active.name}/{status.active.version}"))
+        # Each version stays active until a decision names it (at least 0.6 s, at most 10 s): a fixed
+        # 0.6 s window for 1.2 was sometimes too short on a loaded CPU (CI: no decision named 1.2).
+        active, done = swaps[-1][2], swaps[-1][1]
         time.sleep(0.6)
+        wait_until = time.monotonic() + 10.0
+        while time.monotonic() < wait_until and not any(r == active and sent >= done for sent, _, r, _, _ in seen):
+            time.sleep(0.05)
     running.clear()
     for thread in carts:
         thread.join(30)

@@ -134,8 +134,11 @@ def test_without_exploration_every_step_is_the_experts(tmp_path: Path) -> None:
     assert steps >= 10, "enough steps to check"
 
 
-def test_exploration_reaches_off_centre_views_and_wall_contact(dataset: Path) -> None:
-    records = [r for split in SPLITS for r in load_records(dataset, split)]
+def test_exploration_reaches_off_centre_views_and_wall_contact(tmp_path: Path) -> None:
+    # On the default phantom: the easy one's wide lumen gave no wall contact in these 100 frames
+    # (seeds 0 and 1), the default one 12 and 10.
+    generate(tmp_path / "ds", size=SIZE, seed=0, config=DatasetConfig(difficulty="default", sensor_noise_sigma=0.0))
+    records = [r for split in SPLITS for r in load_records(tmp_path / "ds", split)]
     actions = Counter(r["action"] for r in records)
     bends = sum(n for a, n in actions.items() if Action(a).bend_direction != (0, 0))
     assert bends >= 10

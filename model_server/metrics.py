@@ -6,7 +6,6 @@ from prometheus_client import CollectorRegistry, Counter, Histogram, Info
 
 from services.metrics import latency_buckets
 
-
 # The model operations that change something (ModelOp names, lower case), counted from the start.
 MODEL_OPERATIONS = ("load", "activate", "rollback", "unload", "shadow")
 

@@ -26,6 +26,7 @@ demo: setup
 ## The whole test suite (unit, integration on loopback Zenoh and virtual CAN, the demo itself).
 test: setup
 	HF_HUB_OFFLINE=1 $(PY) -m pytest -q
+	HF_HUB_OFFLINE=1 $(PY) -m pytest -q -m own_process
 
 lint: setup
 	$(VENV)/bin/ruff check .

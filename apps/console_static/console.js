@@ -24,6 +24,7 @@ const spark = $("sparkline").getContext("2d");
 const diag = (window.__bilivla = {
   frames: 0, liveFrames: 0, lastFrameId: null, lastFrameSeq: null, focusRadiusPx: null,
   estops: [], status: null, acks: [], notices: [], wsOpen: false,
+  wsOpens: 0, wsCloses: [], messages: 0, // the link's history, for a test's failure message
   edgeOk: () => edgeOk(), // what the page believes (its link to the service included)
 });
 
@@ -49,16 +50,20 @@ function connect() {
   socket.onopen = () => {
     ws = socket;
     diag.wsOpen = true;
+    diag.wsOpens += 1;
     backoffMs = 250;
   };
   socket.onmessage = (ev) => {
     lastMessageAt = performance.now();
+    diag.messages += 1;
     if (typeof ev.data === "string") onText(JSON.parse(ev.data));
     else onFrame(ev.data);
   };
   socket.onclose = (ev) => {
     if (ws === socket) ws = null;
     diag.wsOpen = false;
+    diag.wsCloses.push({ code: ev.code, reason: ev.reason, t_ms: Math.round(performance.now()) });
+    if (diag.wsCloses.length > 20) diag.wsCloses.shift();
     if (ev.code === 1008 && ev.reason === "log in first") {
       // The session is gone (expired, or the token was changed): the login page, not a silent console.
       notice("LOGGED OUT: log in again (E-STOP here is not delivered meanwhile: use the hardware emergency stop)", true);

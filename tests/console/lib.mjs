@@ -73,9 +73,14 @@ export async function until(page, fn, what, timeout = 10_000, arg = null) {
   try {
     await page.waitForFunction(fn, arg, { timeout, polling: 10 });
   } catch (err) {
-    const snap = await page.evaluate(() => JSON.stringify(window.__bilivla && window.__bilivla.status && {
-      edge: window.__bilivla.status.edge, state: window.__bilivla.status.state,
-    })).catch(() => "?");
+    const snap = await page.evaluate(() => {
+      const d = window.__bilivla;
+      if (!d) return "no console script on the page";
+      return JSON.stringify({
+        edge: d.status && d.status.edge, state: d.status && d.status.state, wsOpen: d.wsOpen,
+        wsOpens: d.wsOpens, wsCloses: d.wsCloses, messages: d.messages, t_ms: Math.round(performance.now()),
+      });
+    }).catch((e) => `? (${e})`);
     throw new Error(`timed out after ${timeout} ms waiting for ${what} (page status: ${snap})`);
   }
 }

@@ -4,10 +4,23 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, Info
 
+from protos import pb
 from services.metrics import latency_buckets
 
-# The model operations that change something (ModelOp names, lower case), counted from the start.
-MODEL_OPERATIONS = ("load", "activate", "rollback", "unload", "shadow")
+# The model operations that only read (they answer even while a load runs, and are not counted).
+READ_ONLY_MODEL_OPS = frozenset({pb.MODEL_OP_LIST, pb.MODEL_OP_STATUS})
+
+
+def model_op_name(op: int) -> str:
+    """``MODEL_OP_LOAD`` → ``load``: the operation label of the metrics and the logs."""
+    return pb.ModelOp.Name(op).removeprefix("MODEL_OP_").lower()
+
+
+# The model operations that change something: every other ModelOp, counted from the start.
+MODEL_OPERATIONS = tuple(
+    model_op_name(op) for op in pb.ModelOp.values() if op != pb.MODEL_OP_UNSPECIFIED and op not in READ_ONLY_MODEL_OPS
+)
+
 
 class ServerMetrics:
     """The model server's metrics, named after vLLM's (``vllm:e2e_request_latency_seconds`` →

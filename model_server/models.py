@@ -47,6 +47,7 @@ from model_server.backends.base import (
     create_backend,
 )
 from model_server.engine import Engine
+from model_server.metrics import READ_ONLY_MODEL_OPS, model_op_name
 from model_server.registry import BASE_PREFIX, Manifest, Registry, RegistryError, backend_options, base_dir, verify
 from model_server.shared_base import BasePool
 from protos import pb
@@ -233,7 +234,7 @@ class ModelHost:
     # --- the entry point ------------------------------------------------------------------------
 
     def execute(self, command: pb.ModelCommand) -> pb.ModelStatus:
-        op = pb.ModelOp.Name(command.op).removeprefix("MODEL_OP_").lower()
+        op = model_op_name(command.op)
         who = command.requested_by or "unknown"
         handlers = {
             pb.MODEL_OP_LIST: lambda: "",
@@ -247,7 +248,7 @@ class ModelHost:
         handler = handlers.get(command.op)
         if handler is None:
             return self._status(ok=False, error=f"unknown model operation {command.op}")
-        if command.op in (pb.MODEL_OP_LIST, pb.MODEL_OP_STATUS):
+        if command.op in READ_ONLY_MODEL_OPS:
             return self._status(ok=True)  # read-only: answers even while a load runs
         try:
             if command.op == pb.MODEL_OP_LOAD:  # long: takes the lock only to check and to publish

@@ -29,6 +29,7 @@ from edge_agent.inference import InferenceClient
 from model_server.admin import send_command
 from model_server.backends.tiny_qwen import init_tiny, save_tiny_adapter
 from model_server.config import ServerConfig
+from model_server.metrics import MODEL_OPERATIONS, READ_ONLY_MODEL_OPS, model_op_name
 from model_server.registry import Registry, pack
 from model_server.server import ModelServer
 from protos import pb
@@ -512,3 +513,19 @@ def test_pack_cli_writes_a_version(tmp_path: Path, stack: Stack) -> None:
     assert out.returncode == 0, out.stderr
     assert "packed bilivla/3.0" in out.stdout
     assert Registry(tmp_path / "reg").get("bilivla/3.0").evaluation == {"sr": 0.9}
+
+
+def test_every_model_operation_has_a_handler_and_a_counted_outcome(stack: Stack) -> None:
+    """Each ModelOp of the wire contract is handled (never "unknown model operation"), and each that
+    changes something is counted under its own name, so a new op cannot go uncounted."""
+    changing = {model_op_name(op) for op in pb.ModelOp.values() if op and op not in READ_ONLY_MODEL_OPS}
+    assert set(MODEL_OPERATIONS) == changing == {"load", "activate", "rollback", "unload", "shadow"}
+    for op in pb.ModelOp.values():
+        if op == pb.MODEL_OP_UNSPECIFIED:
+            continue
+        name = model_op_name(op)
+        before = _operations(stack, name, "refused") + _operations(stack, name, "ok")
+        status = stack.admin(op, version="bilivla/0.0-missing")
+        assert not status.error.startswith("unknown model operation"), (name, status)
+        counted = _operations(stack, name, "refused") + _operations(stack, name, "ok") - before
+        assert counted == (0 if op in READ_ONLY_MODEL_OPS else 1), (name, status)

@@ -193,9 +193,13 @@ def run_carts(
     deadline_s: float = 30.0,
     max_batch_size: int = 8,
     batch_window_s: float = 0.0,
+    min_decisions: int = 0,
+    max_window_s: float = 120.0,
 ) -> dict[str, Any]:
     """Run ``carts`` closed-loop carts against a fresh Engine on ``backend``; measure ``seconds`` after
-    ``warmup_s``. Counts the Decisions that reached their cart inside the window. Batches are counted
+    ``warmup_s``, or longer until ``min_decisions`` have come back inside the window (at most
+    ``max_window_s``: on a loaded host one tiny-model decision can outlast a short window).
+    Counts the Decisions that reached their cart inside the window. Batches are counted
     from the Decisions' own ``timings.batch_size`` (a batch of b contributes b Decisions of 1/b each):
     exact per window, where two reads of the engine's histogram could straddle a batch."""
     registry = CollectorRegistry()
@@ -212,6 +216,11 @@ def run_carts(
         time.sleep(warmup_s)
         start = time.monotonic()
         time.sleep(seconds)
+        while (
+            sum(1 for cart in fleet for r in list(cart.replies) if r.received >= start) < min_decisions
+            and time.monotonic() - start < max_window_s
+        ):
+            time.sleep(0.05)
         end = time.monotonic()
     finally:
         for cart in fleet:
@@ -279,6 +288,7 @@ def measure(
     max_batch_size: int = 8,
     batch_window_s: float = 0.0,
     log: Callable[[str], None] = print,
+    min_decisions: int = 0,
 ) -> list[dict[str, Any]]:
     """Every setting on the same backend, side by side: ``rounds`` rounds, each running every setting
     for ``seconds / rounds`` (after its own warm-up), so that all settings see the same machine state
@@ -290,7 +300,15 @@ def measure(
         for carts in cart_counts:
             log(f"… round {round_index + 1}/{rounds}, {carts} cart(s): {seconds / rounds:.1f} s")
             run = run_carts(
-                backend, carts, jpegs, seconds / rounds, warmup_s, deadline_s, max_batch_size, batch_window_s
+                backend,
+                carts,
+                jpegs,
+                seconds / rounds,
+                warmup_s,
+                deadline_s,
+                max_batch_size,
+                batch_window_s,
+                min_decisions,
             )
             latencies[carts] += run.pop("ok_latencies_s")
             runs[carts].append(run)

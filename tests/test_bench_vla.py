@@ -40,7 +40,11 @@ def requests(count: int) -> list[BackendRequest]:
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_closed_loop_carts_get_only_ok_decisions(backend: QwenVLBackend) -> None:
-    settings = throughput.measure(backend, [1, 2], seconds=1.5, warmup_s=0.3, rounds=1, log=lambda _: None)
+    # At least 4 decisions per setting however slow the host (at load 20 one took 5.0 s, longer than the
+    # 1.5 s window, and a setting saw none): what is checked is what came back, not how fast.
+    settings = throughput.measure(
+        backend, [1, 2], seconds=1.5, warmup_s=0.3, rounds=1, log=lambda _: None, min_decisions=4
+    )
     assert [s["carts"] for s in settings] == [1, 2]
     for setting in settings:
         assert setting["decisions_ok"] > 0, setting

@@ -51,8 +51,12 @@ def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: S
         faulted = edge.wait(lambda: edge.mode == "fault", 10 * STEP + 5, "the latched fault")
         # A decision that was already on its way when the server died may still execute; from the
         # first fallback on, only retreats reach the drives.
-        first_fallback = min(r.sent_mono for r in edge.recorder.records if r.command.reason is not None)
-        assert first_fallback >= killed
+        fallbacks_at = [r.sent_mono for r in edge.recorder.records if r.command.reason is not None]
+        # Before the kill a loaded host can miss a deadline (the server's first, cold answer took 161 ms
+        # of 150 at load 19): that step fell back and the next good decision resumed autonomy.
+        early = [r.command.reason.value for r in edge.recorder.records if r.command.reason and r.sent_mono < killed]
+        assert set(early) <= {"deadline_miss"}, early
+        first_fallback = min(t for t in fallbacks_at if t >= killed)
         retreats = roller_targets(edge.cart, first_fallback - 0.001)
         assert retreats, "the drives received no fallback set-point"
         assert all(b < a for a, b in itertools.pairwise(retreats)), f"not all backward: {retreats}"
@@ -67,9 +71,10 @@ def test_server_killed_mid_run_falls_back_then_latches(router_port: int, edge: S
             registry.get_sample_value("bilivla_edge_fallback_total", {"reason": r}) or 0
             for r in ("no_server", "deadline_miss")
         )
-        assert fallbacks == len(retreats)
+        assert fallbacks == len(retreats) + len(early)
         assert (registry.get_sample_value("bilivla_edge_decision_latency_seconds_count") or 0) >= 3
-        assert registry.get_sample_value("bilivla_edge_actions_total", {"action": "backward"}) == len(retreats)
+        backward = registry.get_sample_value("bilivla_edge_actions_total", {"action": "backward"})
+        assert backward == len(retreats) + len(early)
         assert registry.get_sample_value("bilivla_edge_mode") == 4  # fault, per the gauge's help text
 
         # The server comes back: still nothing moves until an operator resets and enables.

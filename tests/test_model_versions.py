@@ -161,38 +161,42 @@ def test_swap_under_load_loses_nothing_and_names_the_version_active_at_the_time(
             session.close()
 
     ready = threading.Barrier(5)
-    carts = [threading.Thread(target=cart, args=(i,)) for i in range(4)]
+    carts = [threading.Thread(target=cart, args=(i,), daemon=True) for i in range(4)]
     for thread in carts:
         thread.start()
-    ready.wait(30)
-    registry = stack.server.registry
+    # A failed swap or a broken barrier must not leave the carts requesting forever (the process hung).
+    try:
+        ready.wait(30)
+        registry = stack.server.registry
 
-    def outcomes() -> dict[str, float]:
-        names = ("ok", "format_failure", "deadline_exceeded", "late", "superseded", "overloaded", "cancelled")
-        names += ("bad_request", "error")
-        return {n: registry.get_sample_value("bilivla_server_requests_total", {"outcome": n}) or 0.0 for n in names}
+        def outcomes() -> dict[str, float]:
+            names = ("ok", "format_failure", "deadline_exceeded", "late", "superseded", "overloaded", "cancelled")
+            names += ("bad_request", "error")
+            return {n: registry.get_sample_value("bilivla_server_requests_total", {"outcome": n}) or 0.0 for n in names}
 
-    before = outcomes()  # every cart finished connecting before the barrier: nothing is in flight
-    time.sleep(1.0)
-    plan = ["bilivla/1.1", "bilivla/1.2", "rollback", "bilivla/1.0", "rollback", "bilivla/1.1", "bilivla/1.0"]
-    for step in plan:
-        started = time.monotonic()
-        if step == "rollback":
-            status = stack.admin(pb.MODEL_OP_ROLLBACK, force=True)
-        else:
-            status = stack.admin(pb.MODEL_OP_ACTIVATE, version=step, force=True)
-        assert status.ok, status.error
-        swaps.append((started, time.monotonic(), f"{status.active.name}/{status.active.version}"))
-        # Each version stays active until a decision names it (at least 0.6 s, at most 10 s): a fixed
-        # 0.6 s window for 1.2 was sometimes too short on a loaded CPU (CI: no decision named 1.2).
-        active, done = swaps[-1][2], swaps[-1][1]
-        time.sleep(0.6)
-        wait_until = time.monotonic() + 10.0
-        while time.monotonic() < wait_until and not any(r == active and sent >= done for sent, _, r, _, _ in seen):
-            time.sleep(0.05)
-    running.clear()
-    for thread in carts:
-        thread.join(30)
+        before = outcomes()  # every cart finished connecting before the barrier: nothing is in flight
+        time.sleep(1.0)
+        plan = ["bilivla/1.1", "bilivla/1.2", "rollback", "bilivla/1.0", "rollback", "bilivla/1.1", "bilivla/1.0"]
+        for step in plan:
+            started = time.monotonic()
+            if step == "rollback":
+                status = stack.admin(pb.MODEL_OP_ROLLBACK, force=True)
+            else:
+                status = stack.admin(pb.MODEL_OP_ACTIVATE, version=step, force=True)
+            assert status.ok, status.error
+            swaps.append((started, time.monotonic(), f"{status.active.name}/{status.active.version}"))
+            # Each version stays active until a decision names it (at least 0.6 s, at most 10 s): a fixed
+            # 0.6 s window for 1.2 was sometimes too short on a loaded CPU (CI: no decision named 1.2).
+            active, done = swaps[-1][2], swaps[-1][1]
+            time.sleep(0.6)
+            wait_until = time.monotonic() + 10.0
+            while time.monotonic() < wait_until and not any(r == active and sent >= done for sent, _, r, _, _ in seen):
+                time.sleep(0.05)
+    finally:
+        running.clear()
+        ready.abort()  # a cart still waiting to start gives up at once
+        for thread in carts:
+            thread.join(30)
 
     # Nothing lost: every request of every cart got its decision, and the server answered everything it
     # received with one (no error, cancellation, supersession or drop) while the versions changed. The

@@ -63,6 +63,7 @@ bench: setup
 	$(PY) bench/decision_signing.py --out artifacts/bench/decision_signing.json
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json
 	$(PY) bench/throughput.py --out artifacts/bench/throughput.json
+	$(PY) bench/pool_throughput.py --out artifacts/bench/pool_throughput.json
 	$(PY) bench/decode_efficiency.py --out artifacts/bench/decode_efficiency.json
 	$(PY) bench/grammar_mask.py --out artifacts/bench/grammar_mask.json
 	$(MAKE) bench-learning

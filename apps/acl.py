@@ -6,11 +6,13 @@ subjects of their ``access_control`` section, deny by default. Roles that act on
 id, so that none can speak for another:
 
 * ``edge-<cart>`` publishes only its own cart's state, executed decisions and camera, listens only to
-  its own stage and control, declares only its own liveliness token, queries the inference pools and
-  watches the servers' liveliness;
-* ``server-<id>`` declares and answers the inference pools and only its own
-  ``bilivla/server/<id>/admin/**``, declares only its own ``bilivla/alive/server/<id>``, and watches the
-  carts' states (the activation guard);
+  its own stage and control, declares only its own liveliness tokens (``bilivla/alive/cart/<cart>`` and
+  its pool membership ``bilivla/alive/pool/*/cart/<cart>``), queries the pools' servers
+  (``bilivla/infer/*/*``) and watches the servers' and the pools' liveliness;
+* ``server-<id>`` declares and answers only its own queryables of the pools (``bilivla/infer/*/<id>``)
+  and its own ``bilivla/server/<id>/admin/**``, declares only its own ``bilivla/alive/server/<id>`` and
+  ``bilivla/alive/pool/*/server/<id>``, and watches the carts' states (the activation guard). So no
+  server can answer for another, nor claim another's place in a pool and with it its carts;
 * operators publish stage and control of any cart and watch states, decisions, camera and liveliness;
   admins query every server's admin keys; routers relay everything to each other.
 
@@ -59,20 +61,21 @@ def _cart_rules(cart: str) -> list[dict[str, Any]]:
         _rule(f"{name}-listens", ["declare_subscriber"], "ingress", commands),
         _rule(f"{name}-hears", ["put"], "egress", commands),
         _rule(f"{name}-answered", ["reply"], "egress", [keys.ALL_POOLS]),
-        _rule(f"{name}-alive", ["liveliness_token"], "ingress", [keys.alive_cart(cart)]),
+        _rule(f"{name}-alive", ["liveliness_token"], "ingress", [keys.alive_cart(cart), keys.every_pool_cart(cart)]),
         _rule(f"{name}-sees-servers", ["declare_queryable"], "egress", [keys.ALL_POOLS]),
         _rule(f"{name}-sees-watchers", ["declare_subscriber"], "egress", own),
     ]
 
 
 def _server_rules(server: str) -> list[dict[str, Any]]:
-    serves = [keys.ALL_POOLS, keys.server_admin(server)]
+    serves = [keys.every_pool(server), keys.server_admin(server)]
     name = f"server-{server}"
+    alive = [keys.alive_server(server), keys.every_pool_server(server)]
     return [
         _rule(f"{name}-serves", ["declare_queryable"], "ingress", serves),
         _rule(f"{name}-replies", ["reply"], "ingress", serves),
         _rule(f"{name}-is-asked", ["query"], "egress", serves),
-        _rule(f"{name}-alive", ["liveliness_token"], "ingress", [keys.alive_server(server)]),
+        _rule(f"{name}-alive", ["liveliness_token"], "ingress", alive),
     ]
 
 
@@ -80,14 +83,15 @@ def _shared_rules() -> list[dict[str, Any]]:
     """Rules of whole roles: routers, operators, admins, and what every edge or server does alike."""
     cart_out = [keys.every_cart("state"), keys.every_cart("executed"), keys.every_cart("camera")]
     commands = [keys.every_cart("stage"), keys.every_cart("control")]
+    membership = [keys.ALIVE_SERVERS, keys.ALL_POOL_SERVERS, keys.ALL_POOL_CARTS]
     return [
         _rule("router-link", _ALL_MESSAGES, ["ingress", "egress"], [keys.EVERYTHING]),
-        _rule("edge-watches-servers", ["liveliness_token"], "egress", [keys.ALIVE_SERVERS]),
+        _rule("edge-watches-servers", ["liveliness_token"], "egress", membership),
         _rule(
             "edge-watches-servers-declare",
             ["declare_liveliness_subscriber", "liveliness_query"],
             "ingress",
-            [keys.ALIVE_SERVERS],
+            membership,
         ),
         _rule("server-watches-carts", ["declare_subscriber"], "ingress", [keys.ALL_CART_STATES]),
         _rule("server-hears-carts", ["put"], "egress", [keys.ALL_CART_STATES]),

@@ -151,7 +151,7 @@ def serve(
     set_: SetOpt = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logging.")] = False,
 ) -> None:
-    """Run a model server answering Observations on bilivla/infer/<pool>."""
+    """Run a model server answering Observations on bilivla/infer/<pool>/<server-id>."""
     _setup_logging(verbose)
     from apps.env import admin_token
     from model_server.backends.base import BackendError

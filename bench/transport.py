@@ -17,11 +17,10 @@ from websockets.sync.server import serve as ws_serve
 
 from edge_agent.inference import InferenceClient
 from protos import pb
-from services import keys
 from services.config import ZenohConfig
 from services.processes import free_port
 from services.zenoh_session import client_config, open_session, router_config
-from tests.sim_harness import decision
+from tests.sim_harness import PoolServer, decision
 from tests.trust import SERVER_KEY, seal, trust_for
 
 
@@ -53,10 +52,9 @@ class ZenohPair:
             endpoint = f"tcp/127.0.0.1:{port}"
             self.server = open_session(ZenohConfig(mode="peer", listen=[endpoint]))
             self.edge = open_session(ZenohConfig(mode="peer", connect=[endpoint]))
-        self.token = self.server.liveliness().declare_token(keys.alive_server("bench"))
         # Served like model_server.zenoh_frontend: a thread reading the queryable's FIFO channel.
-        self.queryable = self.server.declare_queryable(keys.infer("bench"), complete=True)
-        self.channel = self.queryable.handler
+        self.member = PoolServer(self.server, "bench", pool="bench")
+        self.channel = self.member.queryable.handler
         self.thread = threading.Thread(target=self._serve, daemon=True)
         self.thread.start()
         self.client = InferenceClient(self.edge, "bench", "cart-1", deadline_s, trust_for([("bench", SERVER_KEY)]))
@@ -81,8 +79,7 @@ class ZenohPair:
 
     def close(self) -> None:
         self.client.close()
-        self.queryable.undeclare()
-        self.token.undeclare()
+        self.member.close()
         for s in (self.edge, self.server, self.router):
             if s is not None:
                 s.close()

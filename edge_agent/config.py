@@ -256,7 +256,7 @@ def parse_accepted_model(entry: str) -> tuple[str, str]:
 @dataclass
 class EdgeConfig:
     cart_id: str = "cart-1"
-    # Inference pool the cart queries: bilivla/infer/<pool>.
+    # Inference pool the cart belongs to: its server is one of the pool's (edge_agent.pool).
     pool: str = "default"
     # Model decision rate, Hz (the paper runs at 2 Hz).
     step_hz: float = 2.0

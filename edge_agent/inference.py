@@ -1,5 +1,6 @@
-"""The edge's inference client: one Observation out on ``bilivla/infer/<pool>``, one valid Decision
-back by the deadline, or a failure with its reason. Never a wait.
+"""The edge's inference client: one Observation out to the pool server assigned to this cart
+(``bilivla/infer/<pool>/<server>``, chosen by ``edge_agent.pool`` from the pool's liveliness), one valid
+Decision back by the deadline, or a failure with its reason. Never a wait.
 
 Hot-path rules (DESIGN §3, NOTES): the querier uses congestion control DROP, express and real-time
 priority, so the request never blocks behind congested traffic; a query that matches no queryable
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from edge_agent.config import EdgeConfig, parse_accepted_model
+from edge_agent.pool import Members, server_for
 from protos import pb
 from services import keys
 from services.domain import Action, Box, FallbackReason, Target
@@ -234,102 +235,136 @@ class InferenceResult:
 
 
 class ServerLiveness:
-    """Which model servers are alive, from their liveliness tokens (``bilivla/alive/server/*``);
-    every change is logged, so the edge's log says when a server was lost."""
+    """Which model servers of the pool are alive, from their pool tokens
+    (``bilivla/alive/pool/<pool>/server/*``); every change is logged, so the edge's log says when a
+    server was lost."""
 
-    def __init__(self, session: zenoh.Session) -> None:
-        self._alive: set[str] = set()
-        self._lock = threading.Lock()
-        self._subscriber = session.liveliness().declare_subscriber(keys.ALIVE_SERVERS, self._on_sample, history=True)
+    def __init__(self, session: zenoh.Session, pool: str) -> None:
+        self._members = Members(session, keys.pool_servers(pool), self._logged)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        server = keys.last_segment(str(sample.key_expr))
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(server)
-            else:
-                self._alive.discard(server)
-            alive = sorted(self._alive)
-        if sample.kind == zenoh.SampleKind.PUT:
-            log.info("model server %s is alive (alive: %s)", server, ", ".join(alive))
+    @staticmethod
+    def _logged(kind: zenoh.SampleKind, server: str, alive: frozenset[str]) -> None:
+        if kind == zenoh.SampleKind.PUT:
+            log.info("model server %s is alive (alive: %s)", server, ", ".join(sorted(alive)))
         else:
-            log.warning("model server %s is gone (alive: %s)", server, ", ".join(alive) or "none")
+            log.warning("model server %s is gone (alive: %s)", server, ", ".join(sorted(alive)) or "none")
 
     @property
     def alive(self) -> frozenset[str]:
-        with self._lock:
-            return frozenset(self._alive)
+        return self._members.members
 
     def close(self) -> None:
-        self._subscriber.undeclare()
+        self._members.close()
 
 
 class InferenceClient:
-    """Sends Observations to the pool and returns the first valid Decision by the deadline."""
+    """Sends Observations to the pool server assigned to this cart (``edge_agent.pool``) and returns the
+    first valid Decision by the deadline."""
 
     def __init__(
         self, session: zenoh.Session, pool: str, cart_id: str, deadline_s: float, trust: DecisionTrust
     ) -> None:
         self.cart_id = cart_id
+        self.pool = pool
         self.deadline_s = deadline_s
         self.trust = trust
-        self.liveness = ServerLiveness(session)
+        self.liveness = ServerLiveness(session, pool)
+        self.carts = Members(session, keys.pool_carts(pool))
         self._session = session
-        self._key = keys.infer(pool)
-        # The query's timeout is the decision deadline: at it Zenoh ends the query with a timeout
-        # reply (measured here: 1.5–2 ms late), which is the deadline miss.
-        self._querier = session.declare_querier(
-            self._key,
-            target=zenoh.QueryTarget.BEST_MATCHING,
-            # Every reply as it arrives: consolidation would hold replies back until the query ends
-            # and merge duplicates, hiding exactly what the client must see and count.
+        self._token = session.liveliness().declare_token(keys.pool_cart(pool, cart_id))
+        self._queriers: dict[str, zenoh.Querier] = {}
+        self._serving: str | None = None  # the server of the last request, to log a move once
+
+    def assigned(self, exclude: frozenset[str] = frozenset()) -> str | None:
+        """The pool server that carries this cart in the current membership view (``exclude``: servers
+        left out of it, e.g. one that just went silent)."""
+        return server_for(self.cart_id, self.carts.members, self.liveness.alive - exclude)
+
+    def _querier(self, server: str) -> zenoh.Querier:
+        querier = self._queriers.get(server)
+        if querier is None:
+            # The query's timeout is the decision deadline: at it Zenoh ends the query with a timeout
+            # reply (measured here: 1.5–2 ms late), which is the deadline miss.
+            querier = self._session.declare_querier(
+                keys.infer(self.pool, server),
+                target=zenoh.QueryTarget.ALL,  # one key, one server: nothing to choose between
+                # Every reply as it arrives: consolidation would hold replies back until the query ends
+                # and merge duplicates, hiding exactly what the client must see and count.
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=self.deadline_s,
+                congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME,
+                express=True,
+            )
+            self._queriers[server] = querier
+        return querier
+
+    def _ask(self, server: str, payload: bytes, timeout_s: float | None = None) -> zenoh.Handler[zenoh.Reply]:
+        if timeout_s is None:
+            return self._querier(server).get(payload=payload)
+        return self._session.get(
+            keys.infer(self.pool, server),
+            payload=payload,
+            target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=deadline_s,
-            congestion_control=zenoh.CongestionControl.DROP,
+            timeout=timeout_s,
+            congestion_control=zenoh.CongestionControl.DROP,  # the querier's settings, once more
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
+
+    def _note_move(self, server: str) -> None:
+        if server != self._serving:
+            log.info(
+                "cart %s: pool %r assigns it to server %s (was %s; %d servers, %d carts in view)",
+                self.cart_id,
+                self.pool,
+                server,
+                self._serving or "none",
+                len(self.liveness.alive),
+                len(self.carts.members | {self.cart_id}),
+            )
+            self._serving = server
 
     def request(self, observation: pb.Observation) -> InferenceResult:
         """Blocks at most ``deadline_s`` (plus Zenoh's timer, ~2 ms). Never raises for a failed
         request: the result says why."""
         start = time.monotonic()
         deadline = start + self.deadline_s
-        if not self.liveness.alive:
+        server = self.assigned()
+        if server is None:
             return InferenceResult(
                 None, FallbackReason.NO_SERVER, 0.0, detail="no model server is alive", started_mono=start
             )
+        self._note_move(server)
         observation.deadline_s = self.deadline_s
         payload = observation.SerializeToString()
         # A FIFO channel read in this thread: measured here, about twice as fast as a Python
         # callback handing replies to a queue (0.27 vs 0.47 ms p50 for a 37 kB frame via a router).
-        replies = self._querier.get(payload=payload)
+        replies = self._ask(server, payload)
         # Hashed while the request is on its way: the replies must name exactly this frame.
         request = Request(self.cart_id, observation.epoch, observation.seq, observation_digest(payload))
         tally = ReplyTally()
         finalised = self._read(replies, request, tally, deadline)
         retried = False
         left = deadline - time.monotonic()
-        if finalised and tally.replies == 0 and left >= RETRY_MIN_BUDGET * self.deadline_s and self.liveness.alive:
-            # Nothing came back, not even an error: the query or its reply was dropped on the way (or
-            # the routes are settling). Once more while the budget allows.
-            retried = True
-            replies = self._session.get(
-                self._key,
-                payload=payload,
-                target=zenoh.QueryTarget.BEST_MATCHING,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=left,
-                congestion_control=zenoh.CongestionControl.DROP,  # the querier's settings, once more
-                priority=zenoh.Priority.REAL_TIME,
-                express=True,
-            )
-            finalised = self._read(replies, request, tally, deadline)
+        if finalised and tally.replies == 0 and left >= RETRY_MIN_BUDGET * self.deadline_s:
+            # Nothing came back, not even an error: the query or its reply was dropped on the way, the
+            # server just died (its liveliness "gone" may not be here yet) or the routes are settling.
+            # Once more while the budget allows, to the cart's server in the view without the silent one
+            # when there is another (any server of the pool can answer any cart).
+            retry_to = self.assigned(exclude=frozenset({server})) or self.assigned()
+            if retry_to is not None:
+                retried = True
+                replies = self._ask(retry_to, payload, timeout_s=left)
+                finalised = self._read(replies, request, tally, deadline)
         latency = time.monotonic() - start
         if tally.decision is not None and tally.failure is None:
             return InferenceResult(tally.decision, None, latency, tally.discarded, "", start, tally.duplicates, retried)
         if tally.replies == 0 and finalised:
-            tally.details.append("no queryable matched the pool" + (" (twice)" if retried else ""))
+            tally.details.append(
+                "no queryable matched the pool" + (" (twice)" if retried else "") + f" (server {server} asked)"
+            )
             reason = FallbackReason.NO_SERVER
         else:
             reason = tally.failure_reason(FallbackReason.DEADLINE_MISS)
@@ -363,5 +398,9 @@ class InferenceClient:
                 return False
 
     def close(self) -> None:
-        self._querier.undeclare()
+        for querier in self._queriers.values():
+            querier.undeclare()
+        self._queriers.clear()
+        self._token.undeclare()
+        self.carts.close()
         self.liveness.close()

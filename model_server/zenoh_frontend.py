@@ -1,4 +1,6 @@
-"""The Zenoh front end: the ``bilivla/infer/<pool>`` queryable and the server's liveliness token.
+"""The Zenoh front end: this server's queryable of the pool, ``bilivla/infer/<pool>/<server>``, and its
+liveliness tokens: ``bilivla/alive/server/<id>`` (the server is up) and
+``bilivla/alive/pool/<pool>/server/<id>`` (it takes carts of the pool: ``edge_agent.pool`` assigns them).
 
 Each query's payload is an Observation; a payload that does not parse is answered with an error
 reply at once (the edge counts it as a server error and keeps waiting for a signed answer). Valid
@@ -33,8 +35,12 @@ class ZenohFrontend:
         self.signer = signer
         # Queries are read from Zenoh's FIFO channel by our own thread rather than taken in a Python
         # callback on Zenoh's runtime thread: measured here, the channel hand-off is about twice as fast.
-        self._queryable = session.declare_queryable(keys.infer(pool), complete=True)
-        self._token = session.liveliness().declare_token(keys.alive_server(server_id))
+        self._queryable = session.declare_queryable(keys.infer(pool, server_id), complete=True)
+        # The pool token last: a cart assigned to this server finds its queryable declared.
+        self._tokens = [
+            session.liveliness().declare_token(keys.alive_server(server_id)),
+            session.liveliness().declare_token(keys.pool_server(pool, server_id)),
+        ]
         # Read from the handler, not the queryable, so that undeclare() can close it under recv().
         self._channel = self._queryable.handler
         self._thread = threading.Thread(target=self._receive, name="zenoh-frontend", daemon=True)
@@ -74,6 +80,7 @@ class ZenohFrontend:
         self.engine.submit(observation, reply)
 
     def close(self) -> None:
-        self._token.undeclare()
+        for token in reversed(self._tokens):  # carts move away before the queryable goes
+            token.undeclare()
         self._queryable.undeclare()
         self._thread.join(timeout=2.0)

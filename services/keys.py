@@ -1,6 +1,7 @@
 """The Zenoh key space of DESIGN §3, in one place: nothing else builds key strings.
 
-bilivla/infer/<pool>                 edge → servers   queryable (Observation → Decision)
+bilivla/infer/<pool>/<server>        edge → a server  queryable (Observation → Decision): each server of a
+                                     pool answers on its own key, each cart asks the one assigned to it
 bilivla/cart/<cart>/camera           edge → viewers   JPEG preview, dropped when congested
 bilivla/cart/<cart>/stage            operator → edge  StageCommand, reliable
 bilivla/cart/<cart>/control          operator → edge  Control, reliable
@@ -9,6 +10,8 @@ bilivla/cart/<cart>/executed         edge → all       ExecutedDecision
 bilivla/server/<id>/admin/**         operator → server model commands
 bilivla/alive/cart/<id>              liveliness token of a cart
 bilivla/alive/server/<id>            liveliness token of a server
+bilivla/alive/pool/<pool>/server/<id> a server's membership of a pool (liveliness): what carts balance over
+bilivla/alive/pool/<pool>/cart/<id>  a cart's membership of a pool (liveliness): who balances with it
 bilivla/sim/<cart>/truth             simulator → demo / evaluation: the phantom's ground truth
 bilivla/sim/<cart>/frame-truth       simulator queryable: the ground truth of one camera frame
                                      (``?frame_id=`` or ``?capture_ns=``), for the oracle only
@@ -32,8 +35,9 @@ def _check(kind: str, value: str) -> str:
     return value
 
 
-def infer(pool: str) -> str:
-    return f"{ROOT}/infer/{_check('pool', pool)}"
+def infer(pool: str, server_id: str) -> str:
+    """The queryable of one server of a pool."""
+    return f"{ROOT}/infer/{_check('pool', pool)}/{_check('server', server_id)}"
 
 
 def cart(cart_id: str, topic: str) -> str:
@@ -74,6 +78,24 @@ def alive_server(server_id: str) -> str:
     return f"{ROOT}/alive/server/{_check('server', server_id)}"
 
 
+def pool_server(pool: str, server_id: str) -> str:
+    return f"{ROOT}/alive/pool/{_check('pool', pool)}/server/{_check('server', server_id)}"
+
+
+def pool_cart(pool: str, cart_id: str) -> str:
+    return f"{ROOT}/alive/pool/{_check('pool', pool)}/cart/{_check('cart', cart_id)}"
+
+
+def pool_servers(pool: str) -> str:
+    """``bilivla/alive/pool/<pool>/server/*``: the servers of a pool."""
+    return pool_server(pool, "x").replace("/server/x", "/server/*")
+
+
+def pool_carts(pool: str) -> str:
+    """``bilivla/alive/pool/<pool>/cart/*``: the carts of a pool."""
+    return pool_cart(pool, "x").replace("/cart/x", "/cart/*")
+
+
 def sim_truth(cart_id: str) -> str:
     return f"{ROOT}/sim/{_check('cart', cart_id)}/truth"
 
@@ -87,7 +109,9 @@ ALL_CART_STATES = f"{ROOT}/cart/*/state"
 ALIVE_CARTS = f"{ROOT}/alive/cart/*"
 # Patterns for the routers' access control (apps/acl.py).
 EVERYTHING = f"{ROOT}/**"
-ALL_POOLS = f"{ROOT}/infer/*"
+ALL_POOLS = f"{ROOT}/infer/*/*"
+ALL_POOL_SERVERS = f"{ROOT}/alive/pool/*/server/*"
+ALL_POOL_CARTS = f"{ROOT}/alive/pool/*/cart/*"
 ALL_SERVER_ADMIN = f"{ROOT}/server/*/admin/**"
 ALL_ALIVE = f"{ROOT}/alive/**"
 
@@ -95,6 +119,21 @@ ALL_ALIVE = f"{ROOT}/alive/**"
 def every_cart(topic: str) -> str:
     """``bilivla/cart/*/<topic>``: that topic of every cart."""
     return cart("x", topic).replace("/x/", "/*/")
+
+
+def every_pool(server_id: str) -> str:
+    """``bilivla/infer/*/<server>``: the queryables of one server in every pool."""
+    return infer("x", server_id).replace("/infer/x/", "/infer/*/")
+
+
+def every_pool_server(server_id: str) -> str:
+    """``bilivla/alive/pool/*/server/<server>``: one server's membership of every pool."""
+    return pool_server("x", server_id).replace("/pool/x/", "/pool/*/")
+
+
+def every_pool_cart(cart_id: str) -> str:
+    """``bilivla/alive/pool/*/cart/<cart>``: one cart's membership of every pool."""
+    return pool_cart("x", cart_id).replace("/pool/x/", "/pool/*/")
 
 
 def last_segment(key: str) -> str:

@@ -1,7 +1,7 @@
 """Authenticated decisions: every model server signs each Decision it sends with its Ed25519 key, and
 the edge verifies the signature with the key it pins for that server before it reads anything else.
 
-The reply payload of ``bilivla/infer/<pool>`` is a ``SignedDecision``: the serialized Decision, the
+The reply payload of ``bilivla/infer/<pool>/<server>`` is a ``SignedDecision``: the serialized Decision, the
 signature over exactly those bytes, and the signing server's id. Signing the bytes that travel (not a
 re-serialisation) leaves nothing to canonicalise: the verifier checks the bytes it received and only
 then parses them. The Decision itself names the Observation it answers (``observation_sha256``), so a

@@ -13,15 +13,18 @@ import uuid
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from apps.edge import EdgeProcess, build_edge
 from edge_agent.agent import EdgeAgent
+from edge_agent.camera import CameraSource
 from edge_agent.config import EdgeConfig
 from edge_agent.records import StepRecord
 from protos import pb
 from services import keys
 from services.config import load
+from services.domain import Stage
 from services.operator import CartLink
 from services.zenoh_session import client_config, open_session
 from sim.camera import SimCamera
@@ -41,9 +44,27 @@ class Recorder:
         self.records.append(record)
 
 
+class StaticCamera(CameraSource):
+    """One fixed 640×480 frame at the camera rate (a gradient unless given): a camera that costs no CPU."""
+
+    def __init__(self, fps: float = 30.0, frame: np.ndarray | None = None) -> None:
+        super().__init__(fps)
+        x = np.linspace(40, 200, 640).astype(np.uint8)
+        self.frame = np.dstack([np.tile(x, (480, 1))] * 3).copy() if frame is None else frame
+
+    def _open(self) -> None:
+        pass
+
+    def _grab(self) -> np.ndarray:
+        return self.frame
+
+
 class SimEdge:
     """``servers``: the server ids whose decisions (signed with ``tests.trust.SERVER_KEY``) it executes;
-    ``difficulty``: the phantom's preset (sim.difficulty; ``easy`` is the phantom these tests were written on)."""
+    ``difficulty``: the phantom's preset (sim.difficulty; ``easy`` is the phantom these tests were written on);
+    ``phantom``: False puts a ``StaticCamera`` in place of the rendered phantom, showing one view of its
+    entry navigation, rendered once (for tests of the request path with several carts in one process, where
+    rendering at the camera rate would starve the drives' heartbeats)."""
 
     def __init__(
         self,
@@ -51,6 +72,7 @@ class SimEdge:
         seed: int = 3,
         servers: tuple[str, ...] = (SCRIPTED,),
         difficulty: str = "easy",
+        phantom: bool = True,
         **overrides: Any,
     ) -> None:
         self.cart_id = f"cart-{uuid.uuid4().hex[:6]}"
@@ -83,8 +105,12 @@ class SimEdge:
             self.recorder = Recorder()
             self.cart = SimulatedCart(self.config.can)
             self.cart.start()
-            phantom = Phantom(seed, difficulty=difficulty)
-            self.camera = SimCamera.for_cart(phantom, self.cart, self.config.camera, seed=seed)
+            scene, rng = Phantom(seed, difficulty=difficulty), np.random.default_rng(seed)
+            self.camera: CameraSource = (
+                SimCamera.for_cart(scene, self.cart, self.config.camera, seed=seed)
+                if phantom
+                else StaticCamera(self.config.camera.fps, scene.render(scene.start_joints(Stage.ENTRY_NAVIGATION, rng)))
+            )
             self.process: EdgeProcess = build_edge(
                 self.config, self.session, subscribers=[self.recorder], camera=self.camera
             )
@@ -156,6 +182,35 @@ def bends_changed(cart: Any, since: float) -> list[tuple[int, int]]:
     return changed
 
 
+class PoolServer:
+    """What a model server declares to take carts of a pool (``model_server.zenoh_frontend``): its own
+    queryable ``bilivla/infer/<pool>/<server>`` (``handler``: a callback, or None for a FIFO channel read
+    from ``queryable.handler``) and its liveliness tokens, the pool's last."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        server_id: str,
+        handler: Callable[[zenoh.Query], None] | None = None,
+        pool: str = "default",
+    ) -> None:
+        key = keys.infer(pool, server_id)
+        self.queryable: zenoh.Queryable[Any] = (
+            session.declare_queryable(key, complete=True)
+            if handler is None
+            else session.declare_queryable(key, handler, complete=True)
+        )
+        self.tokens = [
+            session.liveliness().declare_token(keys.alive_server(server_id)),
+            session.liveliness().declare_token(keys.pool_server(pool, server_id)),
+        ]
+
+    def close(self) -> None:
+        for token in reversed(self.tokens):
+            token.undeclare()
+        self.queryable.undeclare()
+
+
 class ScriptedServer:
     """A real queryable on the pool answering from a script: (delay_s, reply or None) per query. A
     Decision is sent as a model server sends it (signed with ``tests.trust.SERVER_KEY`` as server
@@ -173,8 +228,7 @@ class ScriptedServer:
         self.script = script
         self.server_id = server_id
         self.count = 0
-        self._queryable = session.declare_queryable(keys.infer("default"), self._on_query, complete=True)
-        self._token = session.liveliness().declare_token(keys.alive_server(server_id))
+        self._member = PoolServer(session, server_id, self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
@@ -197,8 +251,7 @@ class ScriptedServer:
         self._threading.Thread(target=answer, daemon=True).start()
 
     def close(self) -> None:
-        self._token.undeclare()
-        self._queryable.undeclare()
+        self._member.close()
 
 
 def decision(obs: pb.Observation, action: pb.Action = pb.ACTION_FORWARD, **changes: Any) -> pb.Decision:

@@ -47,7 +47,11 @@ def test_missing_config_file_is_named(tmp_path: Path) -> None:
 
 
 def test_key_space() -> None:
-    assert keys.infer("default") == "bilivla/infer/default"
+    assert keys.infer("default", "gpu-1") == "bilivla/infer/default/gpu-1"
+    assert keys.pool_server("default", "gpu-1") == "bilivla/alive/pool/default/server/gpu-1"
+    assert keys.pool_carts("default") == "bilivla/alive/pool/default/cart/*"
+    assert keys.every_pool("gpu-1") == "bilivla/infer/*/gpu-1"
+    assert keys.every_pool_cart("cart-1") == "bilivla/alive/pool/*/cart/cart-1"
     assert keys.state("cart-1") == "bilivla/cart/cart-1/state"
     assert keys.control("cart-1") == "bilivla/cart/cart-1/control"
     assert keys.server_admin("gpu-1") == "bilivla/server/gpu-1/admin/**"

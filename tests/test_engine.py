@@ -171,7 +171,7 @@ def test_over_zenoh_end_to_end(zsession) -> None:  # type: ignore[no-untyped-def
     assert results[-1].decision is not None and results[-1].decision.action is Action.RIGHT_DOWN
     # A payload that is not an Observation gets an error reply, which the client counts as malformed.
     session = zsession()
-    replies = list(session.get("bilivla/infer/default", payload=b"\x00\x01garbage", timeout=2))
+    replies = list(session.get("bilivla/infer/default/gpu-1", payload=b"\x00\x01garbage", timeout=2))
     assert len(replies) == 1 and replies[0].err is not None
     frontend.close()
     end = time.monotonic() + 5

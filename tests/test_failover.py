@@ -1,7 +1,8 @@
-"""A pool of two model servers: one is SIGKILLed mid-run and Zenoh routes the cart's requests to the other.
+"""A pool of two model servers: the one serving the cart is SIGKILLed mid-run and the cart moves to the other.
 
 Real processes and real Zenoh on loopback: a router (the ``router_port`` fixture), two ``bilivla serve``
-processes (reference backend) declaring the same queryable ``bilivla/infer/default``, and an edge agent
+processes (reference backend) of pool ``default``, each on its own ``bilivla/infer/default/<id>``, the
+cart assigned to one of them by ``edge_agent.pool``, and an edge agent
 on the simulated cart (``tests.sim_harness.SimEdge``: in this process, so that the set-points the
 simulated drives received over virtual CAN can be read back). What an observer of the cart sees comes
 from its ExecutedDecision messages over Zenoh; what moved comes from the drives' own set-point log.

@@ -16,9 +16,8 @@ import zenoh
 
 from edge_agent.inference import InferenceClient
 from protos import pb
-from services import keys
 from services.domain import Action, FallbackReason
-from tests.sim_harness import decision
+from tests.sim_harness import PoolServer, decision
 from tests.trust import seal, trust_for
 
 pytestmark = pytest.mark.timeout(60)
@@ -48,8 +47,7 @@ class FakeServer:
     ) -> None:
         self.script = script
         self.queries = 0
-        self._queryable = session.declare_queryable(keys.infer("default"), self._on_query, complete=True)
-        self._token = session.liveliness().declare_token(keys.alive_server(server_id))
+        self._member = PoolServer(session, server_id, self._on_query)
 
     def _on_query(self, query: zenoh.Query) -> None:
         raw = query.payload.to_bytes()
@@ -67,8 +65,7 @@ class FakeServer:
         threading.Thread(target=answer, daemon=True).start()
 
     def close(self) -> None:
-        self._token.undeclare()
-        self._queryable.undeclare()
+        self._member.close()
 
 
 def _client(session: zenoh.Session, deadline_s: float = DEADLINE) -> InferenceClient:
@@ -194,17 +191,14 @@ def test_an_error_reply_is_counted_and_never_ends_the_wait_whatever_it_says(zses
 
         threading.Thread(target=later, daemon=True).start()
 
-    session = zsession()
-    queryable = session.declare_queryable(keys.infer("default"), answer, complete=True)
-    token = session.liveliness().declare_token(keys.alive_server("scripted"))
+    member = PoolServer(zsession(), "scripted", answer)
     client = _client(zsession())
     _wait_alive(client)
     result = client.request(_obs())
     assert result.decision is not None, (result.failure, result.detail)
     assert result.discarded[FallbackReason.SERVER_ERROR] == 1
     client.close()
-    token.undeclare()
-    queryable.undeclare()
+    member.close()
 
 
 def test_a_query_that_ends_without_any_reply_is_sent_once_more_within_the_deadline(zsession) -> None:  # type: ignore[no-untyped-def]

@@ -23,7 +23,6 @@ import zenoh
 from prometheus_client import CollectorRegistry
 
 from edge_agent.agent import EdgeAgent
-from edge_agent.camera import CameraSource
 from edge_agent.config import EdgeConfig
 from edge_agent.inference import InferenceClient
 from edge_agent.metrics import EdgeMetrics
@@ -42,7 +41,7 @@ from services.domain import Action, ControlCommand, FallbackReason, Stage
 from services.signing import DecisionSigner, new_private_key
 from services.zenoh_session import client_config, open_session
 from sim.drives import SimulatedCart
-from tests.sim_harness import ScriptedServer, bends_changed, decision
+from tests.sim_harness import ScriptedServer, StaticCamera, bends_changed, decision
 from tests.trust import SCRIPTED, pinned, seal, server_key_file, trust_for
 
 pytestmark = pytest.mark.timeout(60)
@@ -54,19 +53,6 @@ STEP_HZ = 2.5
 ATTACK = pb.ACTION_LEFT  # what every attack asks for: a bend, which a retreat never makes
 
 Script = Callable[[pb.Observation, int], list[tuple[float, pb.Decision | bytes | None]]]
-
-
-class StaticCamera(CameraSource):
-    def __init__(self) -> None:
-        super().__init__(30.0)
-        x = np.linspace(40, 200, 640).astype(np.uint8)
-        self.frame = np.dstack([np.tile(x, (480, 1))] * 3).copy()
-
-    def _open(self) -> None:
-        pass
-
-    def _grab(self) -> np.ndarray:
-        return self.frame
 
 
 class Steps:
@@ -422,7 +408,7 @@ def test_liveliness_changes_are_logged(zsession: Callable[[], zenoh.Session], ca
     client = InferenceClient(zsession(), "default", "cart-1", 0.25, trust_for())
     server_session = zsession()
     with caplog.at_level(logging.INFO, logger="edge_agent.inference"):
-        token = server_session.liveliness().declare_token(keys.alive_server("gpu-7"))
+        token = server_session.liveliness().declare_token(keys.pool_server("default", "gpu-7"))
         end = time.monotonic() + 5
         while not client.liveness.alive and time.monotonic() < end:
             time.sleep(0.01)

@@ -311,7 +311,7 @@ def test_an_operator_cannot_pose_as_a_model_server(router: tuple[int, Client], c
     def forge(query: zenoh.Query) -> None:
         query.reply(query.key_expr, b"a forged decision")
 
-    pool = keys.infer("forged")
+    pool = keys.infer("forged", "gpu-2")
     for who in ("operator-console", "server-gpu-2"):  # the second proves the check can pass
         queryable = client(who).declare_queryable(pool, forge)
         time.sleep(0.3)
@@ -346,3 +346,64 @@ def test_operator_tools_speak_mtls_with_their_identity(
     assert half.returncode == 1 and "set both BILIVLA_TLS_DIR and BILIVLA_TLS_IDENTITY" in half.stderr
     plain = run()  # no certificate: the mTLS router refuses the session
     assert plain.returncode == 1 and "cannot open a Zenoh client session" in plain.stderr
+
+
+def test_a_rogue_server_cannot_take_another_servers_carts_or_answer_for_it(
+    router: tuple[int, Client], server: ModelServer, certs: Path
+) -> None:
+    """server-gpu-2 may answer only bilivla/infer/*/gpu-2 and hold only its own pool token: it cannot
+    declare gpu-1's queryable or place in the pool, nor tokens for ids it has no certificate for, and a
+    cart cannot count for another cart. Its own place it may take, and then it carries its share."""
+    _, client = router
+    impostor = client("server-gpu-2")
+    forged: list[str] = []
+
+    def forge(query: zenoh.Query) -> None:
+        forged.append(str(query.key_expr))
+        query.reply(query.key_expr, b"a forged decision")
+
+    # Each kept until the end of the test: a dropped declaration is undeclared.
+    attempts = [
+        impostor.declare_queryable(keys.infer("default", "gpu-1"), forge),  # gpu-1's own key
+        impostor.liveliness().declare_token(keys.pool_server("default", "gpu-1")),  # gpu-1's place
+        impostor.liveliness().declare_token(keys.pool_server("default", "gpu-3")),  # an id it has no certificate for
+        impostor.liveliness().declare_token(keys.pool_cart("default", "cart-9")),  # a cart, to skew the shares
+        client("edge-cart-2").liveliness().declare_token(keys.pool_cart("default", "cart-1")),  # a cart for another
+    ]
+    time.sleep(0.3)
+    pinned = TrustConfig(server_keys_file=str(certs / "server-keys.toml")).pinned_keys()
+    trust = DecisionTrust(DecisionVerifier(pinned))
+    cart1 = InferenceClient(client("edge-cart-1"), "default", "cart-1", 0.25, trust)
+    assert _wait(lambda: cart1.liveness.alive == {"gpu-1"} and cart1.carts.members == {"cart-1"}, 5)
+    jpeg = encode_jpeg(np.full((480, 640, 3), 90, np.uint8))
+
+    def ask(inference: InferenceClient, cart: str, seq: int) -> str:
+        observation = pb.Observation(
+            cart_id=cart, epoch=1, seq=seq, stage=pb.STAGE_LUMEN_TRAVERSAL, jpeg=jpeg, width=640, height=480
+        )
+        result = inference.request(observation)
+        if result.decision is None:
+            return f"refused: {result.failure.value if result.failure else '?'}"
+        return result.decision.server_id
+
+    assert [ask(cart1, "cart-1", seq) for seq in range(1, 11)] == ["gpu-1"] * 10
+    assert forged == [], "the impostor must not even see gpu-1's queries"
+    time.sleep(0.3)
+    assert cart1.liveness.alive == {"gpu-1"} and cart1.carts.members == {"cart-1"}
+
+    # The check can pass: under its own id gpu-2 joins the pool and is assigned one of two carts; what it
+    # answers is unsigned here, so that cart refuses it (and moves nothing).
+    declared = [impostor.declare_queryable(keys.infer("default", "gpu-2"), forge)]
+    declared.append(impostor.liveliness().declare_token(keys.pool_server("default", "gpu-2")))
+    cart2 = InferenceClient(client("edge-cart-2"), "default", "cart-2", 0.25, trust)
+    both = {"gpu-1", "gpu-2"}
+    views = (cart1, cart2)
+    settled = _wait(lambda: all(c.liveness.alive == both and c.carts.members == {"cart-1", "cart-2"} for c in views), 5)
+    assert settled, [(c.liveness.alive, c.carts.members) for c in views]
+    answers = {ask(cart1, "cart-1", 20), ask(cart2, "cart-2", 1)}
+    assert answers == {"gpu-1", "refused: malformed"}, answers
+    assert forged == [keys.infer("default", "gpu-2")]
+    cart1.close()
+    cart2.close()
+    for declaration in [*declared, *attempts]:
+        declaration.undeclare()

@@ -11,8 +11,9 @@
 # Project name: `docker compose -p bilivla-gpu …` (the top-level `name:` key is newer than the schema the tests use).
 
 # One model server of the pool. Each server has its own id (its Zenoh liveliness token, admin key
-# space and certificate server-<id>.pem), its own HTTP port and its own GPU; Zenoh routes every
-# request of bilivla/infer/<pool> to one live server, so adding a server is adding one line below.
+# space and certificate server-<id>.pem), its own HTTP port and its own GPU; it answers on
+# bilivla/infer/<pool>/<id> and the carts share themselves out over the pool's live servers (edge_agent/pool.py),
+# so adding a server is adding one line below.
 x-model-server: &model-server
   image: ${BILIVLA_SERVER_IMAGE:-bilivla-server:0.1.0}
   build:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import platform
 import sys
 import time
@@ -284,8 +285,28 @@ def bench_wall_contact(trials: int) -> dict[str, Any]:
     return summary_ms(reactions) | {"target_ms": 33.0, "trials": trials}
 
 
+def as_the_edge_runs(bench: Any, *args: Any) -> dict[str, Any]:
+    """``bench(*args)`` in a process of its own, run as the edge process runs (``apps.edge.run_edge``):
+    every thread under SCHED_FIFO at ``EdgeConfig.process_realtime_priority`` from the start (the bench
+    freezes its start-up objects out of the collector once it runs). In this process, at normal priority
+    and beside the other benches' objects, a gen-2 collection of 47-153 ms held the interpreter lock over
+    the deadline."""
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        result: dict[str, Any] = pool.apply(_realtime, (bench, *args))
+    return result
+
+
+def _realtime(bench: Any, *args: Any) -> dict[str, Any]:
+    from services.realtime import make_current_thread_realtime
+
+    realtime = make_current_thread_realtime(EdgeConfig.process_realtime_priority, "the bench's edge")
+    result: dict[str, Any] = bench(*args)
+    return result | {"sched_fifo": realtime}
+
+
 def bench_deadline_miss(trials: int, deadline_s: float = 0.1) -> dict[str, Any]:
     from edge_agent.records import StepRecord
+    from services.realtime import freeze_startup_objects
 
     camera = ToggleCamera(endoscope_like_frame(), contact_frame())
     # A server that takes every query and never answers it: only the deadline ends the wait.
@@ -295,35 +316,100 @@ def bench_deadline_miss(trials: int, deadline_s: float = 0.1) -> dict[str, Any]:
     records: list[StepRecord] = recorder.records
     try:
         _enable(agent)
+        freeze_startup_objects()
         end = time.monotonic() + trials / 5.0 + 5
         while sum(1 for r in records if r.result is not None) < trials and time.monotonic() < end:
             time.sleep(0.01)
     finally:
         close()
     after: list[float] = []
+    returned: list[float] = []  # the edge's own decision that the deadline passed, on its clock
     log = cart.setpoint_log
     for r in records:
         if r.result is None or r.result.failure is None:
             continue
         due = r.result.started_mono + deadline_s
+        returned.append(r.result.started_mono + r.result.latency_s - due)
         accepted = next(
             (s.received_mono for s in log if s.node_id == 3 and s.received_mono >= r.sent_mono - 0.001), None
         )
         if accepted is not None:
             after.append(accepted - due)
-    return summary_ms(after) | {"target_ms": 5.0, "deadline_ms": deadline_s * 1000}
+    extra = {"target_ms": 5.0, "deadline_ms": deadline_s * 1000}
+    return summary_ms(after) | extra | {"request_ended": summary_ms(returned)}
+
+
+def bench_deadline_wait(count: int, deadline_s: float = 0.05) -> dict[str, Any]:
+    """When a request to a silent server ends, after its deadline, side by side in blocks of 10: the
+    edge's own clock (``InferenceClient``: replies handed to a queue it waits on with its own timeout)
+    against Zenoh's timer (the previous client: a querier whose timeout is the deadline, its FIFO channel
+    read until Zenoh ends the query). Client-side only: no agent, no drives."""
+    import zenoh
+
+    from edge_agent.inference import InferenceClient
+    from services import keys
+    from services.processes import free_port
+    from services.realtime import freeze_startup_objects
+    from services.zenoh_session import client_config, open_session, router_config
+    from tests.sim_harness import PoolServer
+    from tests.trust import trust_for
+
+    port = free_port()
+    router = open_session(router_config(port))
+    server_session, edge = open_session(client_config(port)), open_session(client_config(port))
+    held: list[zenoh.Query] = []  # the silent server keeps every query open until the end
+    member = PoolServer(server_session, "silent", held.append, pool="bench")
+    client = InferenceClient(edge, "bench", "cart-1", deadline_s, trust_for([]))
+    end = time.monotonic() + 5
+    while not client.liveness.alive and time.monotonic() < end:
+        time.sleep(0.01)
+    querier = edge.declare_querier(
+        keys.infer("bench", "silent"),
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=deadline_s,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.REAL_TIME,
+        express=True,
+    )
+    ours: list[float] = []
+    zenohs: list[float] = []
+    freeze_startup_objects()
+    try:
+        for block in range(2 * count // 10):
+            for _ in range(10):
+                start = time.monotonic()
+                if block % 2 == 0:
+                    client.request(pb.Observation(cart_id="cart-1", epoch=1, seq=1, jpeg=b"x"))
+                    ours.append(time.monotonic() - start - deadline_s)
+                else:
+                    replies = querier.get(payload=b"x")
+                    for _reply in replies:  # until Zenoh's timer ends the query
+                        pass
+                    zenohs.append(time.monotonic() - start - deadline_s)
+            for query in held:
+                query.drop()
+            held.clear()
+    finally:
+        querier.undeclare()
+        client.close()
+        member.close()
+        for session in (edge, server_session, router):
+            session.close()
+    return {"edge_clock": summary_ms(ours), "zenoh_timer": summary_ms(zenohs), "deadline_ms": deadline_s * 1000}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--count", type=int, default=500, help="requests per transport")
-    parser.add_argument("--trials", type=int, default=30, help="wall-contact and deadline-miss trials")
+    parser.add_argument("--trials", type=int, default=30, help="wall-contact trials")
+    parser.add_argument("--miss-trials", type=int, default=200, help="deadline-miss trials (5 per second)")
     parser.add_argument("--out", type=Path, default=Path("artifacts/bench/loop_latency.json"))
     args = parser.parse_args()
     results: dict[str, Any] = {"machine": platform.platform(), "python": platform.python_version()}
     results["overhead"] = bench_overhead(args.count)
     results["wall_contact_to_backward"] = bench_wall_contact(args.trials)
-    results["deadline_miss_to_fallback"] = bench_deadline_miss(args.trials)
+    results["deadline_miss_to_fallback"] = as_the_edge_runs(bench_deadline_miss, args.miss_trials)
+    results["deadline_wait"] = as_the_edge_runs(bench_deadline_wait, args.miss_trials)
     o = results["overhead"]
     print(f"{'measure':<44}{'p50 ms':>10}{'p99 ms':>10}{'target':>14}")
     rows = [
@@ -336,6 +422,9 @@ def main() -> None:
         ("edge-added overhead, Zenoh peer to peer", o["zenoh_peer_total"], "p99 ≤ 2"),
         ("edge-added overhead, websockets + msgpack", o["ws_total"], "(baseline)"),
         ("wall contact → backward accepted by drive", results["wall_contact_to_backward"], "≤ 33"),
+        ("miss: the wait ends, Zenoh's timer (after dl)", results["deadline_wait"]["zenoh_timer"], "(before)"),
+        ("miss: the wait ends, edge's clock (after dl)", results["deadline_wait"]["edge_clock"], ""),
+        ("deadline miss → the request ends (after dl)", results["deadline_miss_to_fallback"]["request_ended"], ""),
         ("deadline miss → fallback accepted (after dl)", results["deadline_miss_to_fallback"], "≤ 5"),
     ]
     for name, stats, target in rows:

@@ -4,8 +4,9 @@ Decision back by the deadline, or a failure with its reason. Never a wait.
 
 Hot-path rules (DESIGN §3, NOTES): the querier uses congestion control DROP, express and real-time
 priority, so the request never blocks behind congested traffic; a query that matches no queryable
-finalises at once with zero replies; the querier's timeout is the decision deadline, and anything
-arriving after the deadline on the edge's monotonic clock is late whatever Zenoh's timer says.
+finalises at once with zero replies; the deadline is the edge's own: replies are handed from Zenoh's
+thread to a queue the step thread waits on until the deadline on its monotonic clock (``Replies``), and
+anything arriving after it is late. Zenoh's query timer only cleans up, ``QUERY_CLEANUP_AFTER_S`` later.
 
 Every reply is judged by ``check_reply``, which does not care how it arrived: first the signature of a
 pinned model server over the reply's bytes (``services.signing``; a missing, unknown or bad one is
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+import queue
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -45,6 +47,10 @@ log = logging.getLogger(__name__)
 
 # A query that ended without any reply is sent once more only while this share of the deadline is left.
 RETRY_MIN_BUDGET = 0.4
+
+# Zenoh's query timeout is the deadline plus this: its timer only cleans the query up, well after the
+# edge's own clock has decided (the timer fired 1.5-2 ms late, and its reply queued behind other threads).
+QUERY_CLEANUP_AFTER_S = 0.2
 
 # How a signed failure status for this very request ends the step.
 _STATUS_REASONS: dict[int, FallbackReason] = {
@@ -234,6 +240,36 @@ class InferenceResult:
     retried: bool = False  # the query ended without any reply and was sent once more
 
 
+_QUERY_END = object()  # what ``Replies.next`` returns once the query has finalised
+
+
+class Replies:
+    """The replies of one query, handed by Zenoh's own thread (``indirect=False``: no Python thread in
+    between) to a queue that the step thread waits on with a timeout of its own clock. So the deadline is
+    ours: Zenoh's query timer fires 1.5–2 ms after it, and reading Zenoh's FIFO channel could only block
+    until that timer's reply (measured: a fallback 16.7 ms after the deadline at p99 that way). The end of
+    the query (Zenoh drops the handler) is ``_QUERY_END``. Each query has its own ``Replies``: a reply to an
+    earlier one can only land in that one's queue, which nobody reads any more."""
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue[object] = queue.SimpleQueue()
+
+    def handler(self) -> zenoh.handlers.Callback[zenoh.Reply]:
+        # SimpleQueue.put never blocks and never raises: nothing can stall or be swallowed on Zenoh's thread.
+        return zenoh.handlers.Callback(self._queue.put, self._ended, indirect=False)
+
+    def _ended(self) -> None:
+        self._queue.put(_QUERY_END)
+
+    def next(self, deadline: float) -> object | None:
+        """The next reply or ``_QUERY_END``; None once ``deadline`` (monotonic) has passed."""
+        left = deadline - time.monotonic()
+        try:
+            return self._queue.get_nowait() if left <= 0 else self._queue.get(timeout=left)
+        except queue.Empty:
+            return None
+
+
 class ServerLiveness:
     """Which model servers of the pool are alive, from their pool tokens
     (``bilivla/alive/pool/<pool>/server/*``); every change is logged, so the edge's log says when a
@@ -283,15 +319,14 @@ class InferenceClient:
     def _querier(self, server: str) -> zenoh.Querier:
         querier = self._queriers.get(server)
         if querier is None:
-            # The query's timeout is the decision deadline: at it Zenoh ends the query with a timeout
-            # reply (measured here: 1.5–2 ms late), which is the deadline miss.
+            # The deadline is the edge's own wait (``Replies.next``); Zenoh's timer ends the query later.
             querier = self._session.declare_querier(
                 keys.infer(self.pool, server),
                 target=zenoh.QueryTarget.ALL,  # one key, one server: nothing to choose between
                 # Every reply as it arrives: consolidation would hold replies back until the query ends
                 # and merge duplicates, hiding exactly what the client must see and count.
                 consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=self.deadline_s,
+                timeout=self.deadline_s + QUERY_CLEANUP_AFTER_S,
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME,
                 express=True,
@@ -299,19 +334,23 @@ class InferenceClient:
             self._queriers[server] = querier
         return querier
 
-    def _ask(self, server: str, payload: bytes, timeout_s: float | None = None) -> zenoh.Handler[zenoh.Reply]:
+    def _ask(self, server: str, payload: bytes, timeout_s: float | None = None) -> Replies:
+        replies = Replies()
         if timeout_s is None:
-            return self._querier(server).get(payload=payload)
-        return self._session.get(
+            self._querier(server).get(payload=payload, handler=replies.handler())
+            return replies
+        self._session.get(
             keys.infer(self.pool, server),
             payload=payload,
+            handler=replies.handler(),
             target=zenoh.QueryTarget.ALL,
             consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout_s,
+            timeout=timeout_s + QUERY_CLEANUP_AFTER_S,
             congestion_control=zenoh.CongestionControl.DROP,  # the querier's settings, once more
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
+        return replies
 
     def _note_move(self, server: str) -> None:
         if server != self._serving:
@@ -327,7 +366,7 @@ class InferenceClient:
             self._serving = server
 
     def request(self, observation: pb.Observation) -> InferenceResult:
-        """Blocks at most ``deadline_s`` (plus Zenoh's timer, ~2 ms). Never raises for a failed
+        """Blocks at most ``deadline_s`` on the edge's own clock. Never raises for a failed
         request: the result says why."""
         start = time.monotonic()
         deadline = start + self.deadline_s
@@ -339,14 +378,13 @@ class InferenceClient:
         self._note_move(server)
         observation.deadline_s = self.deadline_s
         payload = observation.SerializeToString()
-        # A FIFO channel read in this thread: measured here, about twice as fast as a Python
-        # callback handing replies to a queue (0.27 vs 0.47 ms p50 for a 37 kB frame via a router).
         replies = self._ask(server, payload)
         # Hashed while the request is on its way: the replies must name exactly this frame.
         request = Request(self.cart_id, observation.epoch, observation.seq, observation_digest(payload))
         tally = ReplyTally()
         finalised = self._read(replies, request, tally, deadline)
         retried = False
+        asked = [server]
         left = deadline - time.monotonic()
         if finalised and tally.replies == 0 and left >= RETRY_MIN_BUDGET * self.deadline_s:
             # Nothing came back, not even an error: the query or its reply was dropped on the way, the
@@ -356,6 +394,7 @@ class InferenceClient:
             retry_to = self.assigned(exclude=frozenset({server})) or self.assigned()
             if retry_to is not None:
                 retried = True
+                asked.append(retry_to)
                 replies = self._ask(retry_to, payload, timeout_s=left)
                 finalised = self._read(replies, request, tally, deadline)
         latency = time.monotonic() - start
@@ -363,7 +402,7 @@ class InferenceClient:
             return InferenceResult(tally.decision, None, latency, tally.discarded, "", start, tally.duplicates, retried)
         if tally.replies == 0 and finalised:
             tally.details.append(
-                "no queryable matched the pool" + (" (twice)" if retried else "") + f" (server {server} asked)"
+                "no queryable matched the pool" + (" (twice)" if retried else "") + f" (asked {', then '.join(asked)})"
             )
             reason = FallbackReason.NO_SERVER
         else:
@@ -373,16 +412,18 @@ class InferenceClient:
         detail = "; ".join(d for d in tally.details[-3:] if d)
         return InferenceResult(None, reason, latency, tally.discarded, detail, start, tally.duplicates, retried)
 
-    def _read(self, replies: zenoh.Handler[zenoh.Reply], request: Request, tally: ReplyTally, deadline: float) -> bool:
-        """Feed ``tally`` until the query ends (True), the deadline passes or the outcome is final (False)."""
+    def _read(self, replies: Replies, request: Request, tally: ReplyTally, deadline: float) -> bool:
+        """Feed ``tally`` until the query ends (True), the deadline passes or the outcome is final (False).
+        The deadline is this thread's own wait on the edge's monotonic clock, not Zenoh's query timer."""
         while True:
-            try:
-                reply = replies.recv()
-            except zenoh.ZError:  # the query finalised: every matching queryable has answered
+            reply = replies.next(deadline)
+            if reply is None:  # the deadline, by our clock
+                return False
+            if reply is _QUERY_END:  # the query finalised: every matching queryable has answered
                 return True
+            assert isinstance(reply, zenoh.Reply)
             if time.monotonic() > deadline:
-                # Zenoh's timer fires a little after ours: whatever arrives past the deadline is late,
-                # and its own timeout error reply always arrives past it.
+                # Handed over just as the deadline passed: late, whatever it says.
                 if reply.ok is not None:
                     tally.discarded[FallbackReason.DEADLINE_MISS] += 1
                     tally.details.append("reply arrived after the deadline")

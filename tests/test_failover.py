@@ -116,6 +116,11 @@ def test_killing_a_server_mid_run_moves_the_pool_to_the_other(
                 after = edge.agent.supervisor.state.counters
                 end = time.monotonic()
             final_mode = edge.mode
+            # Paused before the servers stop: the pool's own teardown is no failover. (Without it, at load
+            # 21-25 the cart went on stepping while the ProcessGroup stopped the survivor, and its
+            # no_server retreats were counted as misses, then latched "fallback exhausted".)
+            edge.control("pause")
+            edge.wait(lambda: edge.mode == "paused", 5, "the pause")
             time.sleep(0.2)  # records are handed to subscribers just after the lock
             every_record = [r for r in edge.recorder.records if r.sent_mono <= end]
             records = [r for r in every_record if r.sent_mono >= killed]

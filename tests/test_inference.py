@@ -244,3 +244,27 @@ def test_liveliness_tracks_server_death(zsession) -> None:  # type: ignore[no-un
     assert client.request(_obs()).failure is FallbackReason.NO_SERVER
     assert time.monotonic() - start < 0.01
     client.close()
+
+
+def test_the_edges_own_clock_ends_the_wait_not_zenohs_timer(zsession) -> None:  # type: ignore[no-untyped-def]
+    """Zenoh's query stays open QUERY_CLEANUP_AFTER_S past the deadline; a reply inside that window
+    still reaches the edge, but the edge's own clock has ended the step at the deadline: a miss, and the
+    late decision is never taken."""
+    from edge_agent.inference import QUERY_CLEANUP_AFTER_S
+
+    late = DEADLINE + QUERY_CLEANUP_AFTER_S / 2
+    server = FakeServer(zsession(), lambda obs: [(late, _good(obs, action=pb.ACTION_LEFT))])
+    client = _client(zsession())
+    _wait_alive(client)
+    start = time.monotonic()
+    result = client.request(_obs())
+    elapsed = time.monotonic() - start
+    assert result.decision is None and result.failure is FallbackReason.DEADLINE_MISS, result
+    assert elapsed < late, f"waited {elapsed * 1000:.0f} ms: the reply at {late * 1000:.0f} ms ended it"
+    assert elapsed <= DEADLINE + 0.05
+    time.sleep(late - elapsed + 0.05)  # the late reply arrives into this request's own, finished queue
+    again = client.request(_obs(seq=6))  # and never into the next request's
+    assert again.decision is None and again.failure is FallbackReason.DEADLINE_MISS
+    assert again.discarded[FallbackReason.STALE] == 0
+    client.close()
+    server.close()

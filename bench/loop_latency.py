@@ -6,9 +6,13 @@ Measured side by side in one run, on loopback, for 640×480 frames:
    send — over our Zenoh querier and over websockets + msgpack (openpi's policy-server transport),
    with a server that answers at once (so the server's compute is not in the number);
 2. wall contact → backward set-point accepted by the simulated drive (target ≤ 33 ms, one frame);
-3. deadline miss → fallback set-point accepted by the simulated drive, after the deadline (≤ 5 ms).
+3. deadline miss → fallback set-point accepted by the simulated drive, after the deadline (≤ 5 ms), and
+   when the wait on a silent server ends: the edge's own clock against Zenoh's timer, side by side;
+   both in a process run as the edge process runs (``as_the_edge_runs``).
 
-Prints a table and writes JSON (``--out``).
+The overhead runs ``--runs`` times (5 by default); the Zenoh/websocket ratios at p50 and p99 are reported
+as their median over the runs with the spread, and the table shows the median run. Prints a table and
+writes JSON (``--out``), with the 1-minute load average before and after.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
 import platform
+import statistics
 import sys
 import time
 import uuid
@@ -403,10 +409,16 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=500, help="requests per transport")
     parser.add_argument("--trials", type=int, default=30, help="wall-contact trials")
     parser.add_argument("--miss-trials", type=int, default=200, help="deadline-miss trials (5 per second)")
+    parser.add_argument("--runs", type=int, default=5, help="overhead runs; the ratios are their median")
     parser.add_argument("--out", type=Path, default=Path("artifacts/bench/loop_latency.json"))
     args = parser.parse_args()
     results: dict[str, Any] = {"machine": platform.platform(), "python": platform.python_version()}
-    results["overhead"] = bench_overhead(args.count)
+    results["load_1min_before"] = os.getloadavg()[0]
+    runs = [bench_overhead(args.count) for _ in range(args.runs)]
+    results["overhead_runs"] = runs
+    # The table shows the run whose Zenoh/websocket p50 ratio (via a router) is the median one.
+    ranked = sorted(runs, key=lambda r: r["zenoh_transport"]["p50_ms"] / r["ws_transport"]["p50_ms"])
+    results["overhead"] = ranked[len(ranked) // 2]
     results["wall_contact_to_backward"] = bench_wall_contact(args.trials)
     results["deadline_miss_to_fallback"] = as_the_edge_runs(bench_deadline_miss, args.miss_trials)
     results["deadline_wait"] = as_the_edge_runs(bench_deadline_wait, args.miss_trials)
@@ -429,10 +441,23 @@ def main() -> None:
     ]
     for name, stats, target in rows:
         print(f"{name:<44}{stats['p50_ms']:>10.3f}{stats['p99_ms']:>10.3f}{target:>14}")
+    ratios: dict[str, Any] = {}
     for name in ("zenoh_transport", "zenoh_peer_transport"):
-        ratio = o[name]["p99_ms"] / o["ws_transport"]["p99_ms"]
-        results[f"{name}_over_ws_p99"] = round(ratio, 3)
-        print(f"{name} / websockets transport, p99 ratio: {ratio:.2f} (≤ 1: ours is no worse)")
+        for q in ("p50_ms", "p99_ms"):
+            each = [r[name][q] / r["ws_transport"][q] for r in runs]
+            summary = {
+                "median": round(statistics.median(each), 3),
+                "min": round(min(each), 3),
+                "max": round(max(each), 3),
+            }
+            ratios[f"{name}_over_ws_{q[:3]}"] = summary | {"runs": [round(x, 3) for x in each]}
+            print(
+                f"{name} / websockets, {q[:3]} ratio over {len(runs)} runs: median {summary['median']:.2f} "
+                f"(spread {summary['min']:.2f}–{summary['max']:.2f}; ≤ 1: ours is no worse)"
+            )
+    results["ratios"] = ratios
+    results["load_1min_after"] = os.getloadavg()[0]
+    print(f"load (1 min) {results['load_1min_before']:.1f} before, {results['load_1min_after']:.1f} after")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")

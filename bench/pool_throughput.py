@@ -106,6 +106,7 @@ def _keys() -> list[tuple[str, Any]]:
 
 
 def requests_counted(port: int) -> float:
+    """``bilivla_server_requests_total`` summed over outcomes, from the /metrics of the server on ``port``."""
     text = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=5).text
     return sum(
         s.value

@@ -15,11 +15,10 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-import httpx
 import pytest
 import zenoh
-from prometheus_client.parser import text_string_to_metric_families
 
+from bench.pool_throughput import requests_counted
 from edge_agent.pool import assign, server_for
 from protos import pb
 from services import keys
@@ -94,13 +93,7 @@ class Servers:
 
     def requests(self, server_id: str) -> float:
         """``bilivla_server_requests_total`` summed over outcomes, from the server's own /metrics."""
-        text = httpx.get(f"http://127.0.0.1:{self.http[server_id]}/metrics", timeout=5).text
-        return sum(
-            sample.value
-            for family in text_string_to_metric_families(text)
-            for sample in family.samples
-            if sample.name == "bilivla_server_requests_total"
-        )
+        return requests_counted(self.http[server_id])
 
 
 class PoolWatch:

@@ -22,6 +22,11 @@ cart and imports nothing of ``sim/``:
 that edge is gone, however it went (SIGKILL included), this process stops within ``PARENT_POLL_S``.
 The gateway's port opens last, once the ring holds a frame and Zenoh is up: a caller waits for it.
 
+The simulator computes with one thread per thread pool (``one_thread_per_pool``): the phantom is rendered
+frame by frame in one thread, and NumPy's and OpenCV's BLAS and worker pools only add threads that spin
+on a cart's two cores between the small array operations of a frame, beside the edge and the model server
+(measured: a third more CPU per frame, and frames rendered late; docs/architecture.md).
+
 Phantom settings (the seed, the start, the difficulty preset of ``sim.difficulty``) are fields of
 ``SimSettings`` and options of ``bilivla sim``; ``apps.edge.SimOptions.argv`` passes them on.
 """
@@ -219,6 +224,21 @@ class SimFrameTruth:
         self._queryable.undeclare()
 
 
+def one_thread_per_pool() -> dict[str, int]:
+    """Limit every BLAS / OpenMP pool loaded into this process (NumPy's OpenBLAS, OpenCV's own) and
+    OpenCV's worker pool to one thread, from now on (``threadpoolctl``, which finds the loaded libraries;
+    environment variables would have to be set before NumPy is imported). Returns the threads each pool
+    had before (library prefix -> threads; ``opencv`` for cv2's pool)."""
+    import cv2
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    before = {str(pool["prefix"]): int(pool["num_threads"]) for pool in threadpool_info()}
+    before["opencv"] = cv2.getNumThreads()
+    threadpool_limits(limits=1)
+    cv2.setNumThreads(1)
+    return before
+
+
 def run_sim(settings: SimSettings, stop: threading.Event) -> None:
     """Run the simulator until ``stop`` is set or the parent process is gone. Raises what its parts
     raise at start (``FrameRingError``, ``OSError`` for a taken port, ``ZenohConnectError``)."""
@@ -227,6 +247,8 @@ def run_sim(settings: SimSettings, stop: threading.Event) -> None:
     from sim.drives import SimulatedCart
     from sim.phantom import Phantom
 
+    pools = one_thread_per_pool()
+    log.debug("thread pools limited to one thread (before: %s)", pools)
     closers: list[Any] = []
     try:
         ring = FrameRingWriter.create(settings.ring, settings.width, settings.height)

@@ -113,6 +113,10 @@ class EdgeAgent:
         self.steps = 0
         self.model: pb.ModelRef = pb.ModelRef()
         self._request_log = RateLimiter()
+        # When the last motion command went to the drives (monotonic seconds), and how many model steps
+        # were decided on a view captured before it (see _wait_for_view_of_last_move).
+        self._last_move_mono: float | None = None
+        self.views_before_move = 0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -180,6 +184,7 @@ class EdgeAgent:
         result: InferenceResult | None = None,
         frame: Frame | None = None,
         jpeg: bytes | None = None,
+        view_before_move: bool = False,
     ) -> Command | None:
         """Supervisor decides and the drives receive, under one lock."""
         with self._act_lock:
@@ -194,6 +199,8 @@ class EdgeAgent:
                     command = self.supervisor.handle(event)
             if command is not None:
                 self._execute(command, report_failure=not isinstance(event, DriveFault))
+                if command.kind is CommandKind.MOVE:
+                    self._last_move_mono = sent
             state = self.supervisor.state
             if state.mode is Mode.IDLE and not state.position_synced and not isinstance(event, PositionSynced):
                 # After a reset the drives may have been moved by hand: learn where they are (an
@@ -216,6 +223,7 @@ class EdgeAgent:
                 result=result,
                 frame=frame,
                 jpeg=jpeg,
+                view_before_move=view_before_move,
             )
             self._notify(step)
         self._publish_state()
@@ -320,7 +328,23 @@ class EdgeAgent:
             else:
                 next_t = time.monotonic()
 
+    def _wait_for_view_of_last_move(self) -> None:
+        """Before a step that may move, wait (at most ``camera.view_after_move_wait_s``) for a frame
+        captured after the last motion command went to the drives. The camera delivers a frame every
+        1/fps, a frame shows the scene of its capture time, and at a step rate near the camera rate the
+        newest frame often predates the previous step's move: deciding on it asks for that move again.
+        Measured at 30 Hz on the phantom (bench/edge_soak.py's demo, seed 41): 32 of 49 steps were decided on
+        a frame captured before the previous command was sent, 11 on the very frame of the step before, and
+        the entry stage swung between opposite bends (23 left-down, 20 right-up, 7 forward in 50 steps)
+        where at 4 Hz it succeeded in 21. Waiting locks the steps to the frames: the step runs as soon as
+        the frame that shows the last move arrives."""
+        wait_s = self.config.camera.view_after_move_wait_s
+        last_move = self._last_move_mono
+        if wait_s > 0 and last_move is not None and self.supervisor.state.mode.moves:
+            self.camera.wait_for_frame(last_move, wait_s)
+
     def _step(self) -> None:
+        self._wait_for_view_of_last_move()
         with self._act_lock:
             outstanding = self.supervisor.begin_step()
             state = self.supervisor.state
@@ -339,6 +363,20 @@ class EdgeAgent:
                 log.error("camera stale: %s", exc)
                 self._act(CameraStale(), StepSource.STEP)
             return
+        last_move = self._last_move_mono
+        view_before_move = last_move is not None and frame.captured_mono <= last_move
+        if last_move is not None and view_before_move:
+            self.views_before_move += 1
+            allowed, suppressed = self._request_log.allow(("view", "before_move"))
+            if allowed:
+                log.warning(
+                    "step seq %d decided on a frame captured %.0f ms before the last move went to the drives (no "
+                    "newer frame within %.0f ms: is the camera slower than the step rate?)%s",
+                    seq,
+                    (last_move - frame.captured_mono) * 1000,
+                    self.config.camera.view_after_move_wait_s * 1000,
+                    suppressed_note(suppressed),
+                )
         jpeg = encode_jpeg(frame.image, self.config.jpeg_quality)
         stage = state.stage
         assert stage is not None  # autonomy needs a stage
@@ -369,7 +407,7 @@ class EdgeAgent:
             assert result.failure is not None
             event = RequestFailed(epoch, seq, result.failure)
         self._log_request(seq, result)
-        self._act(event, StepSource.STEP, result=result, frame=frame, jpeg=jpeg)
+        self._act(event, StepSource.STEP, result=result, frame=frame, jpeg=jpeg, view_before_move=view_before_move)
 
     def _drives_ready(self) -> bool:
         """Whether the drives may take a set-point now; if not, the fault is latched with the drives'

@@ -67,12 +67,16 @@ class CameraSource(ABC):
     every new frame: that is where camera-rate checks (the local wall-contact detector) run.
     """
 
+    # Stamp a frame when ``_grab`` starts (the source samples the scene then, as the simulator does)
+    # instead of when it returns (a device whose read returns the frame just exposed).
+    stamp_before_grab = False
+
     def __init__(self, fps: float = 30.0) -> None:
         self.fps = fps
         # How often the capture thread asks for a frame (a source that polls may ask more often).
         self.poll_period_s = 1.0 / fps
         self._latest: Frame | None = None
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()  # notified on every new frame (wait_for_frame)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._listeners: list[FrameListener] = []
@@ -91,10 +95,11 @@ class CameraSource(ABC):
     def _next_frame(self) -> Frame | None:
         """The next frame, stamped now and numbered by this source; a source whose frames carry their
         own capture time and number (the frame ring) overrides this instead of ``_grab``."""
+        started = time.monotonic()
         image = self._grab()
         if image is None:
             return None
-        frame = Frame(image, time.monotonic(), self._index)
+        frame = Frame(image, started if self.stamp_before_grab else time.monotonic(), self._index)
         self._index += 1
         return frame
 
@@ -128,6 +133,19 @@ class CameraSource(ABC):
             time.sleep(0.005)
         raise CameraUnavailableError(f"no frame within {timeout_s:.1f} s of starting: check the camera")
 
+    def wait_for_frame(self, captured_after: float, timeout_s: float) -> Frame | None:
+        """The newest frame once one captured after ``captured_after`` (monotonic seconds) is there, waiting
+        at most ``timeout_s`` for it; None when none came in time (the caller's ``read_latest`` still judges
+        the newest frame's age)."""
+        end = time.monotonic() + timeout_s
+        with self._lock:
+            while self._latest is None or self._latest.captured_mono <= captured_after:
+                left = end - time.monotonic()
+                if left <= 0 or self._stop.is_set():
+                    return None
+                self._lock.wait(left)
+            return self._latest
+
     def read_latest(self, max_age_s: float) -> Frame:
         """The newest frame. Raises ``CameraStaleError`` if it is older than ``max_age_s``."""
         with self._lock:
@@ -151,6 +169,7 @@ class CameraSource(ABC):
             if frame is not None:
                 with self._lock:
                     self._latest = frame
+                    self._lock.notify_all()
                 for listener in self._listeners:
                     listener(frame)
             next_t += period

@@ -33,6 +33,12 @@ class CameraConfig:
     height: int = 480
     # A frame older than this (edge monotonic clock) is stale: the supervisor holds and faults.
     max_frame_age_s: float = 0.2
+    # How long a step waits for a frame captured after the last motion command went to the drives, before
+    # it decides on the newest frame anyway (counted in bilivla_edge_views_before_move_total). At a step
+    # rate near the camera rate the newest frame often predates the last move, and a decision on a view
+    # that does not show the last move repeats it: at 30 Hz the entry stage oscillated between opposite
+    # bends (edge_agent.agent). 0: never wait.
+    view_after_move_wait_s: float = 0.05
     # How long the edge waits at start for the camera's first frame before refusing to start.
     first_frame_timeout_s: float = 10.0
 

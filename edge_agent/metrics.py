@@ -71,6 +71,12 @@ class EdgeMetrics:
             "bilivla_edge_can_errors_total", "Errors from the CANopen master (EMCY, send failures).", registry=registry
         )
         self.steps = Counter("bilivla_edge_steps_total", "Model decision steps taken.", registry=registry)
+        self.views_before_move = Counter(
+            "bilivla_edge_views_before_move_total",
+            "Model steps decided on a frame captured before the previous motion command went to the drives "
+            "(no newer frame within camera.view_after_move_wait_s): a camera slower than the step rate.",
+            registry=registry,
+        )
         self.drive_faults = Counter(
             "bilivla_edge_drive_faults_total",
             "Faults the CANopen master latched, by node id ('master' for its own heartbeat) and kind "

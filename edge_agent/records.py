@@ -38,6 +38,9 @@ class StepRecord:
     result: InferenceResult | None = None  # the model's answer, for model steps
     frame: Frame | None = None
     jpeg: bytes | None = None
+    # A model step decided on a frame captured before the previous motion command went to the drives (no
+    # newer frame came within camera.view_after_move_wait_s): its view did not show that move.
+    view_before_move: bool = False
 
 
 class EdgeSubscriber(Protocol):

@@ -129,6 +129,8 @@ class MetricsSubscriber:
                 m.duplicate_replies.inc(result.duplicates)
             if result.retried:
                 m.request_retries.inc()
+            if record.view_before_move:
+                m.views_before_move.inc()
         if record.frame is not None:
             m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))
 

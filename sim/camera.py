@@ -48,6 +48,11 @@ class _Cart(Protocol):
 class SimCamera(CameraSource):
     """Renders ``phantom`` at ``origin + pose_source()``; see the module docstring."""
 
+    # A frame is stamped when the drives' positions were read for it, the moment its picture shows (a
+    # real camera's exposure), not at the end of its render (10-15 ms on an idle core, far more on a
+    # loaded one): stamped after it, a frame would pass for newer than what it shows.
+    stamp_before_grab = True
+
     def __init__(
         self,
         phantom: Phantom,

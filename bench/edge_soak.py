@@ -11,9 +11,12 @@
    request failures (deadline misses and every other reason a request can fail) against the < 0.1 %
    target, fallbacks by reason, latched faults by kind (infrastructure: camera stale, drive fault,
    the heartbeat among them; timing: retreats exhausted on request failures; policy: retreats
-   exhausted on wall contact, the baseline's own path, reported but not the camera rate's), decision
-   latency, and the CPU seconds per step of the edge process and of the simulator
-   (``/proc/<pid>/stat``, user + system, over the stepping windows).
+   exhausted on wall contact or the stage's wall-contact limit, the baseline's own path, reported but
+   not the camera rate's), decision latency, and the CPU seconds per step of the edge process and of the simulator
+   (``/proc/<pid>/stat``, user + system, over the stepping windows). The phantom is the demo's ``easy``
+   preset by default (``--difficulty``): the reference backend succeeds on it, which keeps policy faults
+   (and the episode restarts they cost) out of a figure that is about the camera rate; they are still
+   counted and printed.
 2. **Demo at 30 Hz**: ``bilivla demo --step-hz 30`` (``apps.demo.run_demo``) on seeds the tests do not
    use (they use 7 and 3): every stage a success with no fallback.
 
@@ -149,7 +152,8 @@ class Episode:
 
 def fault_kind(state: pb.EdgeState) -> str:
     """infrastructure (camera stale, drive/heartbeat), timing (retreats exhausted on deadline misses) or
-    policy (retreats exhausted on wall contact: the baseline's own path on the phantom)."""
+    policy (retreats exhausted on wall contact, or the stage's wall-contact limit: the baseline's own path
+    on the phantom)."""
     reason = PB_TO_REASON.get(state.last_fallback)
     if reason is not None and reason.value in ("camera_stale", "drive_fault"):
         return f"infrastructure: {reason.value}"
@@ -157,6 +161,8 @@ def fault_kind(state: pb.EdgeState) -> str:
         return "timing: retreats exhausted on request failures"
     if reason is not None and reason.value == "exhausted":
         return "policy: retreats exhausted on wall contact"
+    if reason is not None and reason.value == "wall_contact_limit":
+        return "policy: the stage's wall-contact limit"
     return f"other: {state.fault}"
 
 
@@ -169,6 +175,7 @@ def soak(
     seed: int,
     max_episodes: int,
     max_wall_s: float,
+    difficulty: str = "easy",
 ) -> dict[str, Any]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -189,7 +196,7 @@ def soak(
         server_keys = throwaway_keys(out / "soak-keys", [server_id])
         signing_key = f"signing_key={out / 'soak-keys' / f'server-{server_id}-decision-key.pem'}"
         server = procs.start("server", ["serve", "--connect", endpoint, "--server-id", server_id, "--set", signing_key])
-        edge_args = ["edge", "--sim", "--sim-seed", str(seed), "--connect", endpoint]
+        edge_args = ["edge", "--sim", "--sim-seed", str(seed), "--sim-difficulty", difficulty, "--connect", endpoint]
         edge_args += ["--set", f"trust.server_keys_file={server_keys}"]
         edge_args += ["--step-hz", str(step_hz), "--deadline", str(deadline), "--metrics-port", "0"]
         edge_args += [
@@ -249,6 +256,7 @@ def soak(
         else "max_wall",
         "episodes": episodes,
         "step_hz": step_hz,
+        "difficulty": difficulty,
         "deadline_s": deadline,
         "can_margins": margins,
         "model_steps": steps,
@@ -291,6 +299,9 @@ def main() -> None:
     parser.add_argument("--stage-steps", type=int, default=150, help="Model steps before moving to the next stage.")
     parser.add_argument("--seed", type=int, default=21, help="The soak's phantom seed.")
     parser.add_argument(
+        "--difficulty", default="easy", help="Phantom preset (sim.difficulty); easy keeps policy faults rare."
+    )
+    parser.add_argument(
         "--max-episodes", type=int, default=100, help="Stop after this many episodes (a host too loaded to step)."
     )
     parser.add_argument(
@@ -306,7 +317,15 @@ def main() -> None:
     print(f"edge soak: {args.duration:.0f} s at {args.step_hz:g} Hz (load average {load_before[0]:.2f})", flush=True)
     margins = args.sim_can_margins
     result = soak(
-        args.duration, args.step_hz, args.stage_steps, margins, work, args.seed, args.max_episodes, args.max_wall
+        args.duration,
+        args.step_hz,
+        args.stage_steps,
+        margins,
+        work,
+        args.seed,
+        args.max_episodes,
+        args.max_wall,
+        args.difficulty,
     )
     seeds = tuple(int(s) for s in args.demo_seeds.split(",") if s.strip())
     demos = demo_runs(seeds, args.step_hz, work) if seeds else []
@@ -329,9 +348,11 @@ def main() -> None:
         f"{'-' if rate is None else f'{100 * rate:.3f}'} % (target < {100 * MISS_TARGET:.1f} %) "
         f"{result['request_failures']}"
     )
+    policy = {k: v for k, v in result["latched_faults"].items() if k.startswith("policy")}
     print(
-        f"  episodes {result['episodes']} in {result['wall_s']} s (stopped by {result['stopped_by']}); "
-        f"latched faults {result['latched_faults'] or 'none'}"
+        f"  episodes {result['episodes']} in {result['wall_s']} s (stopped by {result['stopped_by']}, "
+        f"{args.difficulty} phantom); latched faults {result['latched_faults'] or 'none'} "
+        f"(policy: {sum(policy.values())})"
     )
     print(f"  fallbacks {result['fallbacks'] or 'none'}")
     print(f"  decision latency p50 {lat['p50_ms']} ms, p99 {lat['p99_ms']} ms, max {lat['max_ms']} ms")

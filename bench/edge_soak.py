@@ -302,7 +302,10 @@ def main() -> None:
         "--difficulty", default="easy", help="Phantom preset (sim.difficulty); easy keeps policy faults rare."
     )
     parser.add_argument(
-        "--max-episodes", type=int, default=100, help="Stop after this many episodes (a host too loaded to step)."
+        "--max-episodes",
+        type=int,
+        default=1000,
+        help="Stop after this many episodes (a host too loaded to step; an easy-phantom episode steps ~3 s).",
     )
     parser.add_argument(
         "--max-wall", type=float, default=3600.0, help="Start no episode after this many seconds (a loaded host)."

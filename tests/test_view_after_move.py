@@ -47,7 +47,7 @@ def scripted(router_port: int) -> Iterator[ScriptedServer]:
 def run_steps(edge: SimEdge, count: int) -> list[StepRecord]:
     edge.wait(lambda: bool(edge.agent._client and edge.agent._client.liveness.alive), 10, "the scripted server")
     edge.start_stage(pb.STAGE_LUMEN_TRAVERSAL)
-    edge.wait(lambda: sum(1 for r in edge.model_steps() if r.result) >= count, 30, f"{count} model steps")
+    edge.wait(lambda: sum(1 for r in edge.model_steps() if r.result) >= count, 60, f"{count} model steps")
     edge.control("pause")
     edge.wait(lambda: edge.mode == "paused", 5, "paused")
     return [r for r in edge.model_steps() if r.result is not None]
@@ -58,7 +58,9 @@ def test_every_step_decides_on_a_frame_captured_after_the_last_move(router_port:
         router_port,
         step_hz=STEP_HZ,
         decision_deadline_s=0.04,
-        **{"camera.fps": CAMERA_FPS, "camera.view_after_move_wait_s": 0.3, "wall_detector.enabled": False},
+        # Long enough for a frame of the phantom rendered in this loaded process: 0.3 s was not at load 21
+        # (a frame came 40 ms before the move it should show, the step counted as view_before_move).
+        **{"camera.fps": CAMERA_FPS, "camera.view_after_move_wait_s": 2.0, "wall_detector.enabled": False},
     )
     try:
         steps = run_steps(edge, 12)

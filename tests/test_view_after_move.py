@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import logging
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -53,15 +54,20 @@ def run_steps(edge: SimEdge, count: int) -> list[StepRecord]:
     return [r for r in edge.model_steps() if r.result is not None]
 
 
+def slow_camera_edge(router_port: int, wait_s: float) -> SimEdge:
+    """An edge stepping at STEP_HZ on a CAMERA_FPS phantom camera that waits ``wait_s`` for a view."""
+    settings: dict[str, Any] = {
+        "camera.fps": CAMERA_FPS,
+        "camera.view_after_move_wait_s": wait_s,
+        "wall_detector.enabled": False,
+    }
+    return SimEdge(router_port, step_hz=STEP_HZ, decision_deadline_s=0.04, **settings)
+
+
 def test_every_step_decides_on_a_frame_captured_after_the_last_move(router_port: int, scripted: ScriptedServer) -> None:
-    edge = SimEdge(
-        router_port,
-        step_hz=STEP_HZ,
-        decision_deadline_s=0.04,
-        # Long enough for a frame of the phantom rendered in this loaded process: 0.3 s was not at load 21
-        # (a frame came 40 ms before the move it should show, the step counted as view_before_move).
-        **{"camera.fps": CAMERA_FPS, "camera.view_after_move_wait_s": 2.0, "wall_detector.enabled": False},
-    )
+    # Long enough for a frame of the phantom rendered in this loaded process: 0.3 s was not at load 21
+    # (a frame came 40 ms before the move it should show, the step counted as view_before_move).
+    edge = slow_camera_edge(router_port, 2.0)
     try:
         steps = run_steps(edge, 12)
         moves = [r for r in steps if r.command.kind is CommandKind.MOVE]
@@ -83,12 +89,7 @@ def test_a_camera_too_slow_for_the_wait_is_counted_and_logged(
     router_port: int, scripted: ScriptedServer, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.WARNING, logger="edge_agent.agent")
-    edge = SimEdge(
-        router_port,
-        step_hz=STEP_HZ,
-        decision_deadline_s=0.04,
-        **{"camera.fps": CAMERA_FPS, "camera.view_after_move_wait_s": 0.01, "wall_detector.enabled": False},
-    )
+    edge = slow_camera_edge(router_port, 0.01)
     try:
         steps = run_steps(edge, 12)
         late = [r for r in steps if r.view_before_move]

@@ -12,9 +12,10 @@ phantom moves (breathing, peristalsis) or its exposure hunts: ``conditions.time_
 Ground truth, per the paper (Sec. III-B, V-A), at the render resolution and normalised:
 
 * ``boxes[Target.PAPILLA]``: the papilla cap, with what is seen through its orifice;
-  ``LUMEN``: the dark lumen of the duct (noise-free brightness below ``lumen_level``) on the way
-  to the stones (a bifurcation's side branch is not it): the connected region holding the deepest
-  view; ``CALCULUS``: the calculus seen best (most pixels lit enough to be seen,
+  ``LUMEN``: the lumen of the duct on the way to the stones (a bifurcation's side branch is not
+  it): of the duct's pixels that are dark (noise-free brightness below ``lumen_level``) or seen at
+  least ``lumen_depth_fraction`` as far as the deepest view (the way on where it is lit), the
+  connected region holding the deepest view; ``CALCULUS``: the calculus seen best (most pixels lit enough to be seen,
   ``calculus_visible_level``, from inside the duct);
   ``WALL``: the whole image when in wall contact. A target that is not visible has no box.
 * ``wall_contact``: the tip is pressed into tissue (sim.anatomy), or tissue nearer than ``contact_mm``
@@ -39,6 +40,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from edge_agent.config import SupervisorConfig
 from services.decision_rule import RuleConfig, RuleDecision, decide, is_centred
 from services.domain import WHOLE_IMAGE, Box, Joints, Stage, Target
 from sim.anatomy import Anatomy, Branch, Pose, Region, ScopeConfig
@@ -61,6 +63,9 @@ class PhantomConfig:
     contact_fraction: float = 0.5
     # Noise-free display brightness below which the duct counts as the dark lumen.
     lumen_level: float = 0.2
+    # … and the duct seen at least this fraction as far as the deepest view counts as the lumen too:
+    # the way on where it is lit (a stricture or bend ahead faces the light), not a shadow beside it.
+    lumen_depth_fraction: float = 0.6
     # Display brightness from which the calculus counts as visible.
     calculus_visible_level: float = 0.15
     # The calculus counts as discovered (lumen traversal's success) once its box covers this much of
@@ -75,7 +80,7 @@ class PhantomConfig:
     # Roller steps of the constant-forward check of start poses (Difficulty.start_constant_action_fails),
     # and how many starts are checked before one is taken unchecked (a duct forward alone gets through).
     constant_check_steps: int = 50
-    constant_check_starts: int = 15
+    constant_check_starts: int = 45
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +129,7 @@ class Phantom:
         self.difficulty = preset(difficulty)
         self.conditions = Conditions.draw(seed, self.difficulty)
         self.anatomy = Anatomy.sample(np.random.default_rng([seed, 0x5EED]), self.difficulty, seed)
+        self._start_branch: Branch | None = None  # where tip() sets the scope down past the junction
         self._renderer = Renderer(self.anatomy, config.scope, config.render, self.conditions.image)
         # Which surface ids (sim.raycast) belong to each branch past a bifurcation: walls and far end.
         self._side_surfaces, self._stone_surfaces = np.zeros(256, bool), np.zeros(256, bool)
@@ -138,8 +144,9 @@ class Phantom:
         return self.anatomy.entry_depth_mm / self.config.scope.roller_radius_mm
 
     def tip(self) -> TipMechanics:
-        """Fresh mechanics of this phantom's scope: ``place`` it, then ``move`` it with the drives."""
-        return TipMechanics(self.conditions.tip, self.anatomy, self.config.scope)
+        """Fresh mechanics of this phantom's scope: ``place`` it, then ``move`` it with the drives (set
+        down on the stone branch after a calculus start that needs it: ``start_joints``)."""
+        return TipMechanics(self.conditions.tip, self.anatomy, self.config.scope, self._start_branch)
 
     def placement(self, where: Where) -> TipPlacement:
         """``where`` as a placement: joints are taken as effective, on the branch the tip points into."""
@@ -198,19 +205,43 @@ class Phantom:
     def start_joints(self, stage: Stage, rng: np.random.Generator, *, check_forward: bool = True) -> Joints:
         """A random start pose for ``stage`` (the paper's random start in the vicinity of the target).
 
-        entry: 20–30 mm before the papilla, bent so that it is visible off-centre; lumen: 2–5 mm inside
+        entry: 20–30 mm before the papilla, bent 0.25–0.5 rad so that it is visible off-centre (0.15 rad
+        more after 15 and after 30 starts from which forward alone gets in); lumen: 2–5 mm inside
         the orifice, the calculus not yet discovered; calculus: 13–21 mm before the stone (7–15 mm
         after 40 tries, where it stays hidden farther off), which is visible off-centre. None of them
         is in wall contact; where the difficulty asks for it (``start_constant_action_fails``,
         ``start_retreat_clear_steps``) and ``check_forward`` (a dataset need not pay for it), driving
         forward alone from an entry or lumen start fails and the fallback's retreats from it stay clear.
         """
+        self._start_branch = None
+        found, fallback = self._search_start(stage, rng, check_forward)
+        if found is None and stage is Stage.CALCULUS_LOCALISATION and self.anatomy.side_branch is not None:
+            # Where every scope set down near the stone points into the side branch (a stone branch
+            # leaving at a sharp angle), the start is set down on the stone branch, as the clinician
+            # who brought it there would have it.
+            self._start_branch = Branch.STONE
+            found, _ = self._search_start(stage, rng, check_forward)
+            if found is None:
+                self._start_branch = None
+        if found is not None:
+            return found
+        if fallback is None:
+            raise RuntimeError(f"phantom seed {self.seed}: no start pose for {stage.label} without wall contact")
+        return fallback
+
+    def _search_start(
+        self, stage: Stage, rng: np.random.Generator, check_forward: bool
+    ) -> tuple[Joints | None, Joints | None]:
+        """``start_joints``' draws: (a start that meets every condition or None, the first one clear of
+        the wall or None)."""
         a, scope = self.anatomy, self.config.scope
         fallback: Joints | None = None
         checks = 0  # starts checked against a constant forward so far
         for attempt in range(60):
             if stage is Stage.ENTRY_NAVIGATION:
-                depth, bend = a.entry_depth_mm - rng.uniform(20.0, 30.0), rng.uniform(0.25, 0.5)
+                # Where forward gets in from every such start, later tries bend farther off the way in.
+                wider = 0.15 * min(checks // 15, 2)
+                depth, bend = a.entry_depth_mm - rng.uniform(20.0, 30.0), rng.uniform(0.25, 0.5) + wider
             elif stage is Stage.LUMEN_TRAVERSAL:
                 depth, bend = a.entry_depth_mm + rng.uniform(2.0, 5.0), rng.uniform(0.04, 0.22)
             else:  # where the stone stays hidden (a stricture, a bend), later tries start nearer it
@@ -237,13 +268,12 @@ class Phantom:
             steps = self.difficulty.start_retreat_clear_steps if stage is not Stage.CALCULUS_LOCALISATION else 0
             if check_forward and not self.retreat_stays_clear(joints, steps):
                 continue  # in the duct a retreat meets the wall near any start (where the duct holds it)
-            checks += self.difficulty.start_constant_action_fails and check_forward
-            if checks <= self.config.constant_check_starts and self.forward_succeeds(stage, joints):
-                continue
-            return joints
-        if fallback is None:
-            raise RuntimeError(f"phantom seed {self.seed}: no start pose for {stage.label} without wall contact")
-        return fallback
+            if self.difficulty.start_constant_action_fails and check_forward:
+                checks += 1
+                if checks <= self.config.constant_check_starts and self.forward_succeeds(stage, joints):
+                    continue
+            return joints, fallback
+        return None, fallback
 
     def retreat_stays_clear(self, start: Joints, steps: int) -> bool:
         """Whether ``steps`` backward steps from ``start`` (the mechanics included, the duodenum
@@ -259,28 +289,48 @@ class Phantom:
         return True
 
     def forward_succeeds(self, stage: Stage, start: Joints) -> bool:
-        """Whether inserting alone from ``start`` (the mechanics included, the duodenum still) meets
-        ``stage``'s criterion before the tip touches tissue or stops advancing. Calculus localisation
-        needs a stop, which forward never is: False.
+        """Whether inserting alone from ``start`` meets ``stage``'s criterion within
+        ``constant_check_steps`` decisions at 2 Hz, the mechanics included and the duodenum moving, in
+        either of two ways the closed loop may answer a contact: with the edge supervisor's answer
+        replayed (``SupervisorConfig``: each decision while the tip touches tissue is a retreat
+        instead, at most ``max_fallback_steps`` in a row and ``max_wall_contacts_per_stage`` in all,
+        one more latches a fault: failure; forward goes on once the tip is clear), or unanswered (a
+        graze the local detector misses: forward goes on). A tip that stops advancing without a
+        retreat fails. Calculus localisation needs a stop, which forward never is: False.
 
-        Followed on the geometry alone, without rendering (it runs for every start drawn): entry is
-        the geometric criterion itself; for lumen traversal a calculus counts as discovered once it
-        is in the lens' field, in sight through the duct and its apparent area reaches
-        ``calculus_discovered_area`` (``_stone_in_sight``), which errs toward "discovered"."""
+        Followed on the geometry alone, without rendering (it runs for every start drawn): contact is
+        the tip pressed into tissue; entry is the geometric criterion itself; for lumen traversal a
+        calculus counts as discovered once it is in the lens' field, in sight through the duct and its
+        apparent area reaches ``calculus_discovered_area`` (``_stone_in_sight``), which errs toward
+        "discovered"."""
         if stage is Stage.CALCULUS_LOCALISATION:
             return False
-        tip, radius = self.tip(), self.config.scope.tip_radius_mm
+        return self._forward_reaches(stage, start, retreat=True) or self._forward_reaches(stage, start, retreat=False)
+
+    def _forward_reaches(self, stage: Stage, start: Joints, *, retreat: bool) -> bool:
+        """``forward_succeeds`` with the supervisor's retreats replayed (``retreat``), or with a contact
+        that nothing answers (the local detector may miss a graze of the orifice's rim: the tip is
+        pushed on while it still advances)."""
+        tip, radius, bounds = self.tip(), self.config.scope.tip_radius_mm, SupervisorConfig()
         placed = tip.place(start)
         step = Joints(0.0, 0.0, 0.4)  # KinematicsConfig.insertion_step_rad: the edge's forward
-        commanded = start
-        for _ in range(self.config.constant_check_steps):
-            commanded = commanded + step
+        commanded, in_a_row, contacts, contact = start, 0, 0, False
+        for k in range(self.config.constant_check_steps):
+            if contact:  # the supervisor's retreat replaces the decision
+                in_a_row, contacts = in_a_row + 1, contacts + 1
+                if in_a_row > bounds.max_fallback_steps or contacts > bounds.max_wall_contacts_per_stage:
+                    return False
+                commanded = commanded - step
+            else:
+                in_a_row = 0
+                commanded = commanded + step
             before = placed.joints.theta_z
             placed = tip.move(commanded)
-            pose = self.pose(placed)
+            pose = self.pose(placed, 0.5 * (k + 1))
             region = self.anatomy.locate(pose, radius)[0]
-            if region is Region.TISSUE or placed.joints.theta_z - before < 1e-6:
-                return False  # in contact, or blocked: forward no longer gets anywhere
+            contact = retreat and region is Region.TISSUE
+            if not contact and in_a_row == 0 and placed.joints.theta_z - before < 1e-6:
+                return False  # blocked without contact: forward no longer gets anywhere
             if stage is Stage.ENTRY_NAVIGATION and self._entry_reached(pose, region):
                 return True
             if stage is Stage.LUMEN_TRAVERSAL and region is Region.DUCT and self._stone_in_sight(pose):
@@ -324,20 +374,21 @@ class Phantom:
         near = float(np.mean((r.depth < cfg.contact_mm) & (r.kind != Kind.DEBRIS)))
         contact = inside or near >= cfg.contact_fraction
         papilla = (r.kind == Kind.PAPILLA) | r.through_orifice
-        dark = ((r.kind == Kind.DUCT) | (r.kind == Kind.DUCT_END)) & (r.value < cfg.lumen_level)
+        duct = (r.kind == Kind.DUCT) | (r.kind == Kind.DUCT_END)
         lumen = None
         if a.side_branch is None:
-            lumen = _lumen_box(dark, r.depth, cfg.min_target_px)
+            lumen = _lumen_box(self._way_on(r, duct), r.depth, cfg.min_target_px)
         elif pose.branch is Branch.STONE:
-            # Past a bifurcation the way on is the stone branch: seen from the trunk, its dark lumen,
-            # or where that is hidden (a bend, a stricture) its opening; the trunk's own dark lumen
-            # while the branch is not in view. Never the side branch.
+            # Past a bifurcation the way on is the stone branch: seen from the trunk, its lumen, or
+            # where that is hidden (a bend, a stricture) its opening; the trunk's own lumen while the
+            # branch is not in view. Never the side branch.
             opening = self._stone_surfaces[r.surface] & (r.kind != Kind.TISSUE)
-            lumen = _lumen_box(dark & opening, r.depth, cfg.min_target_px)
+            lumen = _lumen_box(self._way_on(r, duct & opening), r.depth, cfg.min_target_px)
             if lumen is None:
                 lumen = _lumen_box(opening, r.depth, cfg.min_target_px)
             if lumen is None:
-                lumen = _lumen_box(dark & ~self._side_surfaces[r.surface], r.depth, cfg.min_target_px)
+                way = self._way_on(r, duct & ~self._side_surfaces[r.surface])
+                lumen = _lumen_box(way, r.depth, cfg.min_target_px)
         stone = self._stone_box(r)
         boxes: dict[Target, Box | None] = {
             Target.PAPILLA: None if inside else _box_of(papilla, cfg.min_target_px),
@@ -366,6 +417,17 @@ class Phantom:
             calculus_distance_mm=float(np.linalg.norm(pose.position - a.calculus_centre)),
             branch=pose.branch.name.lower(),
         )
+
+    def _way_on(self, r: Rendering, duct: np.ndarray) -> np.ndarray:
+        """The lumen's pixels among ``duct``: dark (noise-free brightness below ``lumen_level``) or seen
+        at least ``lumen_depth_fraction`` as far as the deepest of them. Brightness alone fails where
+        the duct ahead faces the light (a stricture, a bend): the way on is lit there and only shadow
+        crescents beside it are dark, so the dark region holding the deepest pixel jumps between them
+        as the tip bends, or there is none."""
+        if not duct.any():
+            return duct
+        far = r.depth >= self.config.lumen_depth_fraction * float(r.depth[duct].max())
+        return duct & ((r.value < self.config.lumen_level) | far)
 
     def _stone_box(self, r: Rendering) -> Box | None:
         """The box of the calculus with most visible pixels (the one a labeller would box)."""

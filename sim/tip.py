@@ -47,8 +47,12 @@ class TipPlacement:
 class TipMechanics:
     """The stateful map from commanded joints to ``TipPlacement`` (module docstring)."""
 
-    def __init__(self, conditions: TipConditions, anatomy: Anatomy, scope: ScopeConfig) -> None:
+    def __init__(
+        self, conditions: TipConditions, anatomy: Anatomy, scope: ScopeConfig, start_branch: Branch | None = None
+    ) -> None:
         self.conditions, self.anatomy, self.scope = conditions, anatomy, scope
+        # The branch a scope set down past the junction is on (``place``); None: the one it points into.
+        self.start_branch = start_branch
         self._commanded: Joints | None = None
         self._play = (0.0, 0.0)  # backlash outputs per knob (knob angle the tendon follows)
         self._depth = 0.0  # mm travelled along the guide
@@ -61,11 +65,19 @@ class TipMechanics:
         return self._placement
 
     def place(self, commanded: Joints) -> TipPlacement:
-        """Start here with no history (the scope set down at ``commanded``, the tendons centred)."""
+        """Start here with no history (the scope set down at ``commanded``, the tendons centred; past
+        the junction on ``start_branch`` where given, else on the branch it points into)."""
         self._commanded = commanded
         self._play = (commanded.theta_x, commanded.theta_y)
         self._depth = self.scope.roller_radius_mm * commanded.theta_z
         self._branch = branch_at(self.anatomy, self.scope, self._bend(), self._depth, self.conditions.free_length_mm)
+        junction = self.anatomy.junction_sigma
+        if (
+            self.start_branch is not None
+            and junction is not None
+            and self._depth - self.anatomy.entry_depth_mm > junction
+        ):
+            self._branch = self.start_branch
         return self._settle()
 
     def move(self, commanded: Joints) -> TipPlacement:

@@ -80,7 +80,7 @@ class PhantomConfig:
     # Roller steps of the constant-forward check of start poses (Difficulty.start_constant_action_fails),
     # and how many starts are checked before one is taken unchecked (a duct forward alone gets through).
     constant_check_steps: int = 50
-    constant_check_starts: int = 45
+    constant_check_starts: int = 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,7 +206,7 @@ class Phantom:
         """A random start pose for ``stage`` (the paper's random start in the vicinity of the target).
 
         entry: 20–30 mm before the papilla, bent 0.25–0.5 rad so that it is visible off-centre (0.15 rad
-        more after 15 and after 30 starts from which forward alone gets in); lumen: 2–5 mm inside
+        more after 5 and after 10 starts from which forward alone gets in); lumen: 2–5 mm inside
         the orifice, the calculus not yet discovered; calculus: 13–21 mm before the stone (7–15 mm
         after 40 tries, where it stays hidden farther off), which is visible off-centre. None of them
         is in wall contact; where the difficulty asks for it (``start_constant_action_fails``,
@@ -240,7 +240,7 @@ class Phantom:
         for attempt in range(60):
             if stage is Stage.ENTRY_NAVIGATION:
                 # Where forward gets in from every such start, later tries bend farther off the way in.
-                wider = 0.15 * min(checks // 15, 2)
+                wider = 0.15 * min(checks // 5, 2)
                 depth, bend = a.entry_depth_mm - rng.uniform(20.0, 30.0), rng.uniform(0.25, 0.5) + wider
             elif stage is Stage.LUMEN_TRAVERSAL:
                 depth, bend = a.entry_depth_mm + rng.uniform(2.0, 5.0), rng.uniform(0.04, 0.22)
@@ -294,9 +294,10 @@ class Phantom:
         either of two ways the closed loop may answer a contact: with the edge supervisor's answer
         replayed (``SupervisorConfig``: each decision while the tip touches tissue is a retreat
         instead, at most ``max_fallback_steps`` in a row and ``max_wall_contacts_per_stage`` in all,
-        one more latches a fault: failure; forward goes on once the tip is clear), or unanswered (a
-        graze the local detector misses: forward goes on). A tip that stops advancing without a
-        retreat fails. Calculus localisation needs a stop, which forward never is: False.
+        one more latches a fault: failure; forward goes on once the tip is clear), or, for entry,
+        unanswered (a graze of the orifice's rim the local detector misses: forward goes on; in the
+        duct the wall fills the view and is seen). A tip that stops advancing without a retreat fails.
+        Calculus localisation needs a stop, which forward never is: False.
 
         Followed on the geometry alone, without rendering (it runs for every start drawn): contact is
         the tip pressed into tissue; entry is the geometric criterion itself; for lumen traversal a
@@ -305,7 +306,9 @@ class Phantom:
         "discovered"."""
         if stage is Stage.CALCULUS_LOCALISATION:
             return False
-        return self._forward_reaches(stage, start, retreat=True) or self._forward_reaches(stage, start, retreat=False)
+        if self._forward_reaches(stage, start, retreat=True):
+            return True
+        return stage is Stage.ENTRY_NAVIGATION and self._forward_reaches(stage, start, retreat=False)
 
     def _forward_reaches(self, stage: Stage, start: Joints, *, retreat: bool) -> bool:
         """``forward_succeeds`` with the supervisor's retreats replayed (``retreat``), or with a contact

@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import math
 import time
+import types
 
 import numpy as np
 import pytest
@@ -18,8 +19,9 @@ from services.domain import Action, Joints, Stage, Target
 from sim.anatomy import Branch, Region
 from sim.camera import SimCamera
 from sim.difficulty import DEFAULT, EASY, HARD, PRESETS, Conditions, describe, preset
-from sim.phantom import Phantom
-from sim.tip import TipPlacement, branch_at
+from sim.phantom import Phantom, _lumen_box
+from sim.raycast import Kind
+from sim.tip import TipMechanics, TipPlacement, branch_at
 
 JUNCTION_SEED = 9  # default difficulty: a bifurcation at 18 mm, no stricture
 STRICTURE_SEED = 6  # default difficulty: a stricture (radius 4.14 → 2.56 mm), no bifurcation
@@ -227,7 +229,7 @@ def test_exposure_hunting_changes_the_picture_not_the_truth() -> None:
 # ------------------------------------------------------------------------------------ start poses
 
 
-@pytest.mark.parametrize("seed", [5, 6])
+@pytest.mark.parametrize("seed", [2, 5])
 def test_start_poses_from_which_driving_forward_alone_fails(seed: int) -> None:
     ph = phantom(seed)
     for stage in (Stage.ENTRY_NAVIGATION, Stage.LUMEN_TRAVERSAL):
@@ -238,6 +240,73 @@ def test_start_poses_from_which_driving_forward_alone_fails(seed: int) -> None:
         # The supervisor's fallback retreats from there (a failed first decision) stay clear of the wall.
         assert ph.retreat_stays_clear(start, ph.difficulty.start_retreat_clear_steps), stage
     assert not ph.forward_succeeds(Stage.CALCULUS_LOCALISATION, Joints()), "forward is never a stop"
+
+
+def test_the_forward_check_runs_only_where_the_difficulty_asks_for_it() -> None:
+    """The easy preset (and a dataset: check_forward=False) never pays for the constant-forward check."""
+    calls: list[Stage] = []
+
+    class Counting(Phantom):
+        def forward_succeeds(self, stage: Stage, start: Joints) -> bool:
+            calls.append(stage)
+            return super().forward_succeeds(stage, start)
+
+    Counting(5, difficulty="easy").start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(5))
+    Counting(5).start_joints(Stage.LUMEN_TRAVERSAL, np.random.default_rng(5), check_forward=False)
+    assert calls == []
+    Counting(5).start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(5))
+    assert calls, "the default preset checks its entry starts"
+
+
+def test_forward_with_the_supervisors_retreats_or_pushing_on_fails_from_the_starts() -> None:
+    """Both ways the closed loop may answer a contact on the way in (the supervisor's retreats, bounded
+    as the edge bounds them, or at the orifice a graze nobody sees) fail from a default start."""
+    for seed in (2, 5):
+        ph = phantom(seed)
+        for stage in (Stage.ENTRY_NAVIGATION, Stage.LUMEN_TRAVERSAL):
+            start = ph.start_joints(stage, np.random.default_rng(seed))
+            assert not ph._forward_reaches(stage, start, retreat=True), (seed, stage)
+        entry = ph.start_joints(Stage.ENTRY_NAVIGATION, np.random.default_rng(seed))
+        assert not ph._forward_reaches(Stage.ENTRY_NAVIGATION, entry, retreat=False), seed
+
+
+def test_a_calculus_start_on_a_sharply_leaving_stone_branch_is_set_down_on_it() -> None:
+    """Seed 5 (default): every scope set down near the stone points into the side branch; the start
+    is set down on the stone branch, the calculus in view off-centre, and the rule solves it."""
+    ph = phantom(5)
+    assert ph.anatomy.side_branch is not None
+    start = ph.start_joints(Stage.CALCULUS_LOCALISATION, np.random.default_rng(5))
+    truth = ph.observe(ph.tip().place(start)).truth
+    assert truth.branch == "stone" and not truth.wall_contact
+    assert truth.box(Target.CALCULUS) is not None and not truth.calculus_centred
+    assert _oracle(ph, Stage.CALCULUS_LOCALISATION, start)[0]
+    # Without the hint the same joints point into the side branch, where nothing is to be found.
+    plain = TipMechanics(ph.conditions.tip, ph.anatomy, ph.config.scope)
+    assert ph.observe(plain.place(start)).truth.branch == "side"
+
+
+def test_the_lumen_is_the_way_on_where_the_duct_ahead_is_lit() -> None:
+    """A stricture ahead facing the light: the far view is lit (above the dark level) and only two
+    shadow crescents beside it are dark. The lumen is the far view, not the crescent that happens to
+    hold the deepest dark pixel."""
+    ph = phantom(STRICTURE_SEED)
+    h, w = 240, 320
+    kind = np.full((h, w), Kind.DUCT, np.uint8)
+    depth = np.full((h, w), 4.0, np.float32)  # the walls around
+    value = np.full((h, w), 0.5, np.float32)
+    yy, xx = np.mgrid[0:h, 0:w]
+    hole = (yy - 120) ** 2 + (xx - 160) ** 2 < 30**2
+    depth[hole], value[hole] = 16.0, 0.4  # the way on: far, lit
+    for cx in (110, 215):  # dark crescents beside it, nearer
+        crescent = (yy - 120) ** 2 + (xx - cx) ** 2 < 8**2
+        depth[crescent], value[crescent] = 6.0 + (cx > 160), 0.05
+    rendering = types.SimpleNamespace(kind=kind, depth=depth, value=value)
+    duct = kind == Kind.DUCT
+    dark_only = _lumen_box(duct & (value < ph.config.lumen_level), depth, ph.config.min_target_px)
+    assert dark_only is not None and dark_only.centre[0] > 0.6, "brightness alone boxes a crescent"
+    lumen = _lumen_box(ph._way_on(rendering, duct), depth, ph.config.min_target_px)  # type: ignore[arg-type]
+    assert lumen is not None
+    assert lumen.centre == pytest.approx((0.5, 0.5), abs=0.02) and lumen.w == pytest.approx(60 / w, abs=0.02)
 
 
 def _oracle(ph: Phantom, stage: Stage, start: Joints, steps: int = 50) -> tuple[bool, int]:

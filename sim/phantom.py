@@ -272,6 +272,8 @@ class Phantom:
                 checks += 1
                 if checks <= self.config.constant_check_starts and self.forward_succeeds(stage, joints):
                     continue
+            elif self._forward_until_contact(stage, joints):
+                continue  # easy presets and datasets keep the starts they had before the replay above
             return joints, fallback
         return None, fallback
 
@@ -334,6 +336,28 @@ class Phantom:
             contact = retreat and region is Region.TISSUE
             if not contact and in_a_row == 0 and placed.joints.theta_z - before < 1e-6:
                 return False  # blocked without contact: forward no longer gets anywhere
+            if stage is Stage.ENTRY_NAVIGATION and self._entry_reached(pose, region):
+                return True
+            if stage is Stage.LUMEN_TRAVERSAL and region is Region.DUCT and self._stone_in_sight(pose):
+                return True
+        return False
+
+    def _forward_until_contact(self, stage: Stage, start: Joints) -> bool:
+        """The earlier, plainer check: forward alone from ``start``, the duodenum still, until the tip
+        first touches tissue or stops advancing (no retreat replayed)."""
+        if stage is Stage.CALCULUS_LOCALISATION:
+            return False
+        tip, radius = self.tip(), self.config.scope.tip_radius_mm
+        placed = tip.place(start)
+        commanded = start
+        for _ in range(self.config.constant_check_steps):
+            commanded = commanded + Joints(0.0, 0.0, 0.4)  # KinematicsConfig.insertion_step_rad
+            before = placed.joints.theta_z
+            placed = tip.move(commanded)
+            pose = self.pose(placed)
+            region = self.anatomy.locate(pose, radius)[0]
+            if region is Region.TISSUE or placed.joints.theta_z - before < 1e-6:
+                return False
             if stage is Stage.ENTRY_NAVIGATION and self._entry_reached(pose, region):
                 return True
             if stage is Stage.LUMEN_TRAVERSAL and region is Region.DUCT and self._stone_in_sight(pose):

@@ -243,7 +243,8 @@ def test_start_poses_from_which_driving_forward_alone_fails(seed: int) -> None:
 
 
 def test_the_forward_check_runs_only_where_the_difficulty_asks_for_it() -> None:
-    """The easy preset (and a dataset: check_forward=False) never pays for the constant-forward check."""
+    """The easy preset (and a dataset: check_forward=False) never pays for the replayed forward check
+    (they keep the plain one they had, so that their starts stay as they were)."""
     calls: list[Stage] = []
 
     class Counting(Phantom):

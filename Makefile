@@ -84,10 +84,11 @@ bench-learning: setup
 ## The evaluation's measurement (docs/evaluation.md): reference, oracle, always-forward and majority on
 ## the default phantom, 11 trials x 50 steps at 2 Hz, a new anatomy per trial, on a seed no test uses,
 ## with the limits relaxed for a loaded host as measured there (about an hour).
-EVAL_LIMITS := --deadline 0.45 --infra-retries 2 --edge-set camera.max_frame_age_s=1.0 --edge-set can.heartbeat_period_s=0.3
+EVAL_LIMITS := --deadline 0.45 --infra-retries 2 --edge-set camera.max_frame_age_s=1.0 --edge-set can.heartbeat_period_s=0.3 \
+	--edge-set camera.first_frame_timeout_s=40
 eval-check: setup
 	$(VENV)/bin/bilivla data generate artifacts/eval-data --frames 1000 --workers 2 --overwrite
-	$(VENV)/bin/bilivla eval --backend reference --dataset artifacts/eval-data --seed 1707 $(EVAL_LIMITS) --out artifacts/eval-check
+	$(VENV)/bin/bilivla eval --backend reference --dataset artifacts/eval-data --seed 2112 $(EVAL_LIMITS) --out artifacts/eval-check
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

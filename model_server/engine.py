@@ -257,6 +257,8 @@ class Engine:
                     if remaining <= 0:
                         break
                     self._cond.wait(remaining)
+            if not self._waiting:  # stop() answered and cleared the queue while this waited
+                return None
             oldest = next(iter(self._waiting.values()))
             chosen = oldest.options.backend if oldest.options is not None else None
             backend = chosen if chosen is not None else self._backend

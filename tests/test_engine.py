@@ -23,6 +23,7 @@ from services.codec import encode_jpeg
 from services.domain import Action, Box, FallbackReason, Target
 from services.signing import DecisionSigner, new_private_key
 from tests.trust import server_key_file, trust_for
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -405,9 +406,38 @@ def test_closed_loop_carts_are_batched_together() -> None:
     engine.submit(_observation(1, cart_id="cart-a"), reply)
     engine.submit(_observation(2, cart_id="cart-b"), reply)
     assert done.wait(10)
-    engine.stop()
-    assert all(d.status == pb.DECISION_OK for d in answered)
+    served = list(answered[:20])
+    engine.stop()  # a resubmitted request still queued is answered "shutting down": not one of the 20
+    assert all(d.status == pb.DECISION_OK for d in served), [d.status for d in served]
+    assert all(d.status == pb.DECISION_SERVER_ERROR for d in answered[20:]), answered[20:]
     assert backend.batches[1:10] == [2] * 9, backend.batches
+
+
+def test_stop_during_the_cohort_wait_ends_the_worker_cleanly() -> None:
+    """stop() while the worker waits for the previous batch's carts: the queued request is answered
+    "shutting down" and the worker ends without an exception (it used to die in StopIteration)."""
+    errors: list[BaseException | None] = []
+    hook = threading.excepthook
+    threading.excepthook = lambda args: errors.append(args.exc_value)
+    try:
+        engine = _engine(ScriptedBackend(), CollectorRegistry(), cohort_wait_s=5.0)
+        first: list[pb.Decision] = []
+        engine.submit(_observation(1, cart_id="cart-a"), first.append)
+        engine.submit(_observation(2, cart_id="cart-b"), first.append)
+        wait_for(lambda: len(first) == 2, 5, "the first two decisions")
+        last = set(engine._last_carts)
+        waiting_cart = "cart-a" if len(last) == 2 else ({"cart-a", "cart-b"} - last).pop()
+        queued: list[pb.Decision] = []
+        engine.submit(_observation(3, cart_id=waiting_cart), queued.append)
+        time.sleep(0.2)  # the worker now waits (up to 5 s) for the other cart of the last batch
+        assert queued == []
+        started = time.monotonic()
+        engine.stop()
+        assert time.monotonic() - started < 2.0  # the worker ended at once, not by the join's timeout
+        assert [d.status for d in queued] == [pb.DECISION_SERVER_ERROR] and "shutting down" in queued[0].error
+        assert errors == []
+    finally:
+        threading.excepthook = hook
 
 
 class SpeakingBackend(ScriptedBackend):

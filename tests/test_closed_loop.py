@@ -189,8 +189,13 @@ def test_drive_emcy_quick_stops_and_latches(router_port: int, edge: SimEdge, zse
         state = edge.agent.supervisor.state
         assert state.last_reason is not None and state.last_reason.value == "drive_fault"
         assert "node 3" in state.fault
-        kinds = [r.command.kind.value for r in edge.recorder.records if r.source == "drive"]
-        assert "quick_stop" in kinds
+        # The supervisor's state changes before the agent records the step it took (same lock, a few
+        # lines apart): under load the test can read "fault" first (CI: no record yet), so wait for it.
+        edge.wait(
+            lambda: "quick_stop" in [r.command.kind.value for r in edge.recorder.records if r.source == "drive"],
+            2,
+            "the drive's quick stop in the edge's record",
+        )
     finally:
         server.close()
 

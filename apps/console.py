@@ -370,6 +370,16 @@ class Console:
             log.info("browser disconnected (%s), %d viewing", client, len(self._viewers))
 
     async def _send_loop(self, websocket: "WebSocket", viewer: _Viewer) -> None:
+        try:
+            await self._send_updates(websocket, viewer)
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # a browser that is sent nothing must not look connected: log, close, it reconnects
+            log.exception("console: sending to a browser failed; closing its connection")
+            with contextlib.suppress(Exception):
+                await websocket.close(code=1011, reason="console error")
+
+    async def _send_updates(self, websocket: "WebSocket", viewer: _Viewer) -> None:
         while True:
             await viewer.wake.wait()
             viewer.wake.clear()

@@ -12,6 +12,12 @@ await runInBrowser(async (browser) => {
   const context = await browser.newContext({ ignoreHTTPSErrors: true, viewport: { width: 1400, height: 980 } });
   const page = await context.newPage();
   const errs = watchErrors(page);
+  page.on("framenavigated", (f) => { if (f === page.mainFrame()) console.error(`NAV ${Date.now()} ${f.url()}`); });
+  page.on("request", (r) => console.error(`REQ ${Date.now()} ${r.url()}`));
+  page.on("requestfinished", (r) => console.error(`DONE ${Date.now()} ${r.url()}`));
+  page.on("requestfailed", (r) => console.error(`FAIL ${Date.now()} ${r.url()} ${r.failure() && r.failure().errorText}`));
+  page.on("console", (m) => console.error(`CONSOLE ${m.type()} ${m.text()}`));
+  page.on("websocket", (w) => { console.error(`WS ${w.url()}`); w.on("close", () => console.error("WS closed")); w.on("framereceived", () => {}); });
   const check = (ok, what) => { if (!ok) throw new Error(`check failed: ${what}`); };
 
   // 1. Not logged in: the login form, not the console (no E-STOP that would not work).

@@ -334,22 +334,11 @@ class InferenceClient:
             self._queriers[server] = querier
         return querier
 
-    def _ask(self, server: str, payload: bytes, timeout_s: float | None = None) -> Replies:
+    def _ask(self, server: str, payload: bytes) -> Replies:
+        # A retry goes through the same querier: its timeout only cleans the query up (the deadline is
+        # ``Replies.next``'s), so it needs no shorter timeout of its own.
         replies = Replies()
-        if timeout_s is None:
-            self._querier(server).get(payload=payload, handler=replies.handler())
-            return replies
-        self._session.get(
-            keys.infer(self.pool, server),
-            payload=payload,
-            handler=replies.handler(),
-            target=zenoh.QueryTarget.ALL,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout_s + QUERY_CLEANUP_AFTER_S,
-            congestion_control=zenoh.CongestionControl.DROP,  # the querier's settings, once more
-            priority=zenoh.Priority.REAL_TIME,
-            express=True,
-        )
+        self._querier(server).get(payload=payload, handler=replies.handler())
         return replies
 
     def _note_move(self, server: str) -> None:
@@ -395,7 +384,7 @@ class InferenceClient:
             if retry_to is not None:
                 retried = True
                 asked.append(retry_to)
-                replies = self._ask(retry_to, payload, timeout_s=left)
+                replies = self._ask(retry_to, payload)
                 finalised = self._read(replies, request, tally, deadline)
         latency = time.monotonic() - start
         if tally.decision is not None and tally.failure is None:

@@ -26,6 +26,7 @@ import zenoh
 from google.protobuf.message import DecodeError
 
 from edge_agent.config import KinematicsConfig
+from edge_agent.pool import Members
 from protos import pb
 from services import keys
 from services.decision_rule import RuleConfig
@@ -155,7 +156,6 @@ class CartWatch:
         self._state_at: float | None = None
         self._states_seen = 0
         self._token = False
-        self._servers: set[str] = set()
         self._step: pb.ExecutedDecision | None = None
         self._last: pb.ExecutedDecision | None = None
         self._last_at: float | None = None
@@ -168,8 +168,9 @@ class CartWatch:
             session.declare_subscriber(keys.state(cart_id), self._on_state),
             session.declare_subscriber(keys.executed(cart_id), self._on_executed),
             session.liveliness().declare_subscriber(keys.alive_cart(cart_id), self._on_token, history=True),
-            session.liveliness().declare_subscriber(keys.ALIVE_SERVERS, self._on_server, history=True),
         ]
+        # The live servers, as every cart's pool sees them (edge_agent.pool.Members).
+        self._servers = Members(session, keys.ALIVE_SERVERS, on_change=lambda *_: self._changed("alive"))
         if camera:
             self._decl.append(session.declare_subscriber(keys.camera(cart_id), self._on_frame))
 
@@ -228,15 +229,6 @@ class CartWatch:
             self._token = sample.kind == zenoh.SampleKind.PUT
         self._changed("alive")
 
-    def _on_server(self, sample: zenoh.Sample) -> None:
-        server = keys.last_segment(str(sample.key_expr))
-        with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._servers.add(server)
-            else:
-                self._servers.discard(server)
-        self._changed("alive")
-
     # ------------------------------------------------------------------ reading
     def link(self) -> EdgeLink:
         with self._lock:
@@ -278,7 +270,7 @@ class CartWatch:
                     "states_seen": self._states_seen,
                 },
                 "state": None if self._state is None else state_json(self._state),
-                "servers": sorted(self._servers),
+                "servers": sorted(self._servers.members),
                 "limits": {
                     "theta_x": [-lim.theta_x_limit_rad, lim.theta_x_limit_rad],
                     "theta_y": [-lim.theta_y_limit_rad, lim.theta_y_limit_rad],
@@ -315,3 +307,4 @@ class CartWatch:
         for decl in self._decl:
             decl.undeclare()
         self._decl.clear()
+        self._servers.close()

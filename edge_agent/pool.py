@@ -69,7 +69,9 @@ class Members:
         self._members: frozenset[str] = frozenset()
         self._lock = threading.Lock()
         self._on_change = on_change
-        self._subscriber = session.liveliness().declare_subscriber(pattern, self._on_sample, history=True)
+        self._subscriber: zenoh.Subscriber[None] | None = session.liveliness().declare_subscriber(
+            pattern, self._on_sample, history=True
+        )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         member = keys.last_segment(str(sample.key_expr))
@@ -88,4 +90,7 @@ class Members:
             return self._members
 
     def close(self) -> None:
-        self._subscriber.undeclare()
+        """Undeclare the subscriber (again: nothing)."""
+        subscriber, self._subscriber = self._subscriber, None
+        if subscriber is not None:
+            subscriber.undeclare()

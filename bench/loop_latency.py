@@ -6,9 +6,12 @@ Measured side by side in one run, on loopback, for 640×480 frames:
    send — over our Zenoh querier and over websockets + msgpack (openpi's policy-server transport),
    with a server that answers at once (so the server's compute is not in the number);
 2. wall contact → backward set-point accepted by the simulated drive (target ≤ 33 ms, one frame);
-3. deadline miss → fallback set-point accepted by the simulated drive, after the deadline (≤ 5 ms), and
-   when the wait on a silent server ends: the edge's own clock against Zenoh's timer, side by side;
-   both in a process run as the edge process runs (``as_the_edge_runs``).
+3. deadline miss → fallback set-point accepted by the simulated drive, after the deadline (≤ 5 ms);
+   rows 2 and 3 with the edge agent in a process of its own, on a cart's interfaces (CAN over socketcand,
+   the camera from a frame ring, Zenoh through a router), and the drives, the camera, the router and the
+   scripted server in this one (``bench.reaction_rig``);
+4. when the wait on a silent server ends: the edge's own clock against Zenoh's timer, side by side, in a
+   process run as the edge process runs (``as_the_edge_runs``; client side only).
 
 The overhead runs ``--runs`` times (5 by default); the Zenoh/websocket ratios at p50 and p99 are reported
 as their median over the runs with the spread, and the table shows the median run. Prints a table and
@@ -33,17 +36,16 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+# The edge processes this bench spawns run this module's top level again: nothing of sim/ or tests/ is
+# imported here (bench_overhead imports its own).
 
+from bench.reaction_rig import EdgeProcess, EdgeWorld, StepRow  # noqa: E402
 from bench.stats import summary_ms  # noqa: E402
-from bench.transport import WebsocketPair, ZenohPair  # noqa: E402
-from edge_agent.camera import CameraSource  # noqa: E402
 from edge_agent.config import CanConfig, EdgeConfig  # noqa: E402
 from edge_agent.motors import CanopenMotorBus  # noqa: E402
 from protos import pb  # noqa: E402
 from services.codec import encode_jpeg  # noqa: E402
-from services.config import load  # noqa: E402
 from services.domain import Joints  # noqa: E402
-from sim.drives import SimulatedCart  # noqa: E402
 
 
 def endoscope_like_frame(seed: int = 0) -> np.ndarray:
@@ -66,6 +68,9 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
     """Each transport runs blocks of ``block`` consecutive steps, the blocks alternating, so both see
     the same machine state while each runs like a cart's steady loop (not interleaved request by
     request, which would wake the other transport's threads in between)."""
+    from bench.transport import WebsocketPair, ZenohPair
+    from sim.drives import SimulatedCart
+
     frame = endoscope_like_frame()
     channel = f"bench-{uuid.uuid4().hex}"
     can_config = CanConfig(interface="virtual", channel=channel)
@@ -145,21 +150,6 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
     return {k: summary_ms(v) for k, v in parts.items()} | {"jpeg_bytes": len(encode_jpeg(frame, 85))}
 
 
-class ToggleCamera(CameraSource):
-    """Normal frames, and contact frames while ``contact`` is set (the reaction test's stimulus)."""
-
-    def __init__(self, normal: np.ndarray, contact: np.ndarray, fps: float = 30.0) -> None:
-        super().__init__(fps)
-        self.normal, self.contact_image = normal, contact
-        self.contact = False
-
-    def _open(self) -> None:
-        pass
-
-    def _grab(self) -> np.ndarray:
-        return self.contact_image if self.contact else self.normal
-
-
 def contact_frame(seed: int = 0) -> np.ndarray:
     """A wall-contact frame: from the phantom when it can make one, else a red-out."""
     import cv2
@@ -172,123 +162,51 @@ def contact_frame(seed: int = 0) -> np.ndarray:
     return cv2.GaussianBlur(red, (31, 31), 12)
 
 
-def _agent(server_script: Any, camera: CameraSource, deadline_s: float, step_hz: float) -> Any:
-    from edge_agent.agent import EdgeAgent
-    from edge_agent.supervisor import Supervisor
-    from edge_agent.telemetry import ZenohTelemetry
-    from services.processes import free_port
-    from services.zenoh_session import client_config, open_session, router_config
-    from tests.sim_harness import ScriptedServer
-    from tests.trust import pinned
-
-    port = free_port()
-    router = open_session(router_config(port))
-    server_session = open_session(client_config(port))
-    server = ScriptedServer(server_session, server_script)
-    config: EdgeConfig = load(
-        None,
-        EdgeConfig,
-        {
-            "cart_id": "bench",
-            "zenoh.mode": "client",
-            "zenoh.connect": [f"tcp/127.0.0.1:{port}"],
-            "can.interface": "virtual",
-            "can.channel": f"bench-{uuid.uuid4().hex}",
-            "metrics_port": 0,
-            "step_hz": step_hz,
-            "decision_deadline_s": deadline_s,
-            "supervisor.max_fallback_steps": 100000,
-            "supervisor.max_fallback_retreat_rad": 1e9,
-            "kinematics.theta_z_min_rad": -1e6,
-            "can.heartbeat_period_s": 0.1,  # see apps.demo.SIM_CAN_ARGS
-            "trust.server_keys": pinned(),  # the scripted server signs as a model server does
-        },
-    )
-    cart = SimulatedCart(config.can)
-    cart.start()
-    session = open_session(config.zenoh)
-    agent = EdgeAgent(config, session, camera, CanopenMotorBus(config.can), Supervisor.from_config(config))
-    telemetry = ZenohTelemetry(session, config.cart_id)  # as the edge process publishes
-    telemetry.attach(agent)
-    agent.start()
-
-    def close() -> None:
-        agent.close()
-        telemetry.close()
-        session.close()
-        cart.stop()
-        server.close()
-        server_session.close()
-        router.close()
-
-    return agent, cart, close
-
-
-def _enable(agent: Any) -> None:
-    from edge_agent.supervisor import Control, StageChanged
-    from services.domain import ControlCommand, Stage
-
-    end = time.monotonic() + 5
-    while not agent._client.liveness.alive and time.monotonic() < end:
-        time.sleep(0.01)
-    agent._act(StageChanged(Stage.ENTRY_NAVIGATION), "operator")
-    agent._act(Control(ControlCommand.ENABLE), "operator")
-    assert agent.supervisor.state.mode.value == "autonomous", agent.supervisor.state.refused
-
-
-class _Records:
-    def __init__(self) -> None:
-        self.records: list[Any] = []
-
-    def on_step(self, record: Any) -> None:
-        self.records.append(record)
+CONTACT_HELD_S = 0.3  # how long each wall-contact trial shows the contact frame
 
 
 def bench_wall_contact(trials: int) -> dict[str, Any]:
+    """Wall contact in the frames → the backward set-point accepted by the drive, from the contact frame's
+    capture; the edge in a process of its own (``bench.reaction_rig``)."""
     from tests.sim_harness import decision
 
-    camera = ToggleCamera(endoscope_like_frame(), contact_frame())
     # The model says "stop" (no motion) and is slow: only the local detector can react in time.
-    agent, cart, close = _agent(lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP))], camera, 0.2, 2.0)
-    recorder = _Records()
-    agent.subscribers.append(recorder)
-    reactions: list[float] = []
+    stop = lambda obs, n: [(0.05, decision(obs, action=pb.ACTION_STOP))]  # noqa: E731
+    world = EdgeWorld(stop, endoscope_like_frame(), contact_frame())
+    onsets: list[float] = []
     try:
-        _enable(agent)
+        edge = EdgeProcess(world.edge_settings(deadline_s=0.2, step_hz=2.0))
+        edge.wait_ready()
         for _ in range(trials):
             time.sleep(0.15)
-            seen = len(recorder.records)
-            camera.contact = True
-            end = time.monotonic() + 1.0
-            record = None
-            while record is None and time.monotonic() < end:
-                record = next(
-                    (
-                        r
-                        for r in recorder.records[seen:]
-                        if r.source == "wall_contact" and r.command.kind.value == "move"
-                    ),
-                    None,
-                )
-                time.sleep(0.0005)
-            camera.contact = False
-            if record is None or record.frame is None:
-                continue
-            time.sleep(0.05)
-            accepted = next(
+            onsets.append(time.monotonic())
+            world.camera.contact = True
+            time.sleep(CONTACT_HELD_S)
+            world.camera.contact = False
+            time.sleep(0.1)
+        recorded = edge.finish()
+        steps: list[StepRow] = recorded["steps"]
+        reactions: list[float] = []
+        for onset in onsets:
+            record = next(
                 (
-                    p.received_mono
-                    for p in cart.setpoint_log
-                    if p.node_id == 3 and p.received_mono >= record.sent_mono - 0.001
+                    s
+                    for s in steps
+                    if s.source == "wall_contact"
+                    and s.command == "move"
+                    and s.frame_captured_mono is not None
+                    and onset <= s.frame_captured_mono < onset + CONTACT_HELD_S
                 ),
                 None,
             )
-            if accepted is not None:
-                reactions.append(accepted - record.frame.captured_mono)
-            time.sleep(0.1)
+            accepted = None if record is None else world.accepted_after(record.sent_mono)
+            if record is not None and record.frame_captured_mono is not None and accepted is not None:
+                reactions.append(accepted - record.frame_captured_mono)
     finally:
-        close()
-    return summary_ms(reactions) | {"target_ms": 33.0, "trials": trials}
+        world.close()
+    extra = {"target_ms": 33.0, "trials": trials, "sched_fifo": recorded["sched_fifo"]}
+    extra["simulated_modules_in_edge"] = recorded["simulated_modules"]
+    return summary_ms(reactions) | extra
 
 
 def as_the_edge_runs(bench: Any, *args: Any) -> dict[str, Any]:
@@ -311,37 +229,28 @@ def _realtime(bench: Any, *args: Any) -> dict[str, Any]:
 
 
 def bench_deadline_miss(trials: int, deadline_s: float = 0.1) -> dict[str, Any]:
-    from edge_agent.records import StepRecord
-    from services.realtime import freeze_startup_objects
-
-    camera = ToggleCamera(endoscope_like_frame(), contact_frame())
-    # A server that takes every query and never answers it: only the deadline ends the wait.
-    agent, cart, close = _agent(lambda obs, n: [(deadline_s + 0.2, None)], camera, deadline_s, 5.0)
-    recorder = _Records()
-    agent.subscribers.append(recorder)
-    records: list[StepRecord] = recorder.records
+    """Deadline miss → the fallback set-point accepted by the drive, after the deadline; the edge in a
+    process of its own (``bench.reaction_rig``), its server taking every query and never answering."""
+    world = EdgeWorld(lambda obs, n: [(deadline_s + 0.2, None)], endoscope_like_frame(), contact_frame())
     try:
-        _enable(agent)
-        freeze_startup_objects()
-        end = time.monotonic() + trials / 5.0 + 5
-        while sum(1 for r in records if r.result is not None) < trials and time.monotonic() < end:
-            time.sleep(0.01)
+        edge = EdgeProcess(world.edge_settings(deadline_s=deadline_s, step_hz=5.0))
+        edge.wait_ready()
+        time.sleep(trials / 5.0 + 0.5)
+        recorded = edge.finish()
+        after: list[float] = []
+        returned: list[float] = []  # the edge's own decision that the deadline passed, on its clock
+        for r in recorded["steps"]:
+            if r.failure is None or r.started_mono is None or r.latency_s is None:
+                continue
+            due = r.started_mono + deadline_s
+            returned.append(r.started_mono + r.latency_s - due)
+            accepted = world.accepted_after(r.sent_mono)
+            if accepted is not None:
+                after.append(accepted - due)
     finally:
-        close()
-    after: list[float] = []
-    returned: list[float] = []  # the edge's own decision that the deadline passed, on its clock
-    log = cart.setpoint_log
-    for r in records:
-        if r.result is None or r.result.failure is None:
-            continue
-        due = r.result.started_mono + deadline_s
-        returned.append(r.result.started_mono + r.result.latency_s - due)
-        accepted = next(
-            (s.received_mono for s in log if s.node_id == 3 and s.received_mono >= r.sent_mono - 0.001), None
-        )
-        if accepted is not None:
-            after.append(accepted - due)
-    extra = {"target_ms": 5.0, "deadline_ms": deadline_s * 1000}
+        world.close()
+    extra = {"target_ms": 5.0, "deadline_ms": deadline_s * 1000, "sched_fifo": recorded["sched_fifo"]}
+    extra["simulated_modules_in_edge"] = recorded["simulated_modules"]
     return summary_ms(after) | extra | {"request_ended": summary_ms(returned)}
 
 
@@ -420,7 +329,7 @@ def main() -> None:
     ranked = sorted(runs, key=lambda r: r["zenoh_transport"]["p50_ms"] / r["ws_transport"]["p50_ms"])
     results["overhead"] = ranked[len(ranked) // 2]
     results["wall_contact_to_backward"] = bench_wall_contact(args.trials)
-    results["deadline_miss_to_fallback"] = as_the_edge_runs(bench_deadline_miss, args.miss_trials)
+    results["deadline_miss_to_fallback"] = bench_deadline_miss(args.miss_trials)
     results["deadline_wait"] = as_the_edge_runs(bench_deadline_wait, args.miss_trials)
     o = results["overhead"]
     print(f"{'measure':<44}{'p50 ms':>10}{'p99 ms':>10}{'target':>14}")

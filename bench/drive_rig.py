@@ -166,6 +166,19 @@ class SetpointHammer:
         self._thread.join(timeout=5)
 
 
+def until_quit() -> None:
+    """Read stdin until a ``quit`` line (or its end): the driver's word to stop."""
+    for line in sys.stdin:
+        if line.strip() == "quit":
+            return
+
+
+def close_in_order(*parts: Any) -> None:
+    """Close the agent, then its telemetry, then their Zenoh session (each has ``close()``)."""
+    for part in parts:
+        part.close()
+
+
 def say(event: str, **fields: Any) -> None:
     print(json.dumps({"event": event, **fields}), flush=True)
 
@@ -273,13 +286,9 @@ def run_agent(args: argparse.Namespace) -> None:
     freeze_startup_objects()  # as apps.edge.run_edge does
     say("ready")
     try:
-        for line in sys.stdin:
-            if line.strip() == "quit":
-                break
+        until_quit()
     finally:
-        agent.close()
-        telemetry.close()
-        session.close()
+        close_in_order(agent, telemetry, session)
 
 
 def main() -> None:

@@ -233,6 +233,7 @@ def _say(event: str, **fields: Any) -> None:
 def _run_edge(settings: dict[str, Any]) -> None:
     """The edge process: the agent with a cart's interfaces, enabled in entry navigation, stepping until
     ``quit`` on stdin; then says what each step recorded."""
+    from bench.drive_rig import close_in_order, until_quit
     from edge_agent.agent import EdgeAgent
     from edge_agent.camera import open_camera
     from edge_agent.config import EdgeConfig
@@ -274,13 +275,9 @@ def _run_edge(settings: dict[str, Any]) -> None:
             raise RuntimeError(f"the edge refused autonomy: {agent.supervisor.state.refused}")
         freeze_startup_objects()  # as apps.edge.run_edge does
         _say("ready")
-        for line in sys.stdin:
-            if line.strip() == "quit":
-                break
+        until_quit()
     finally:
-        agent.close()
-        telemetry.close()
-        session.close()
+        close_in_order(agent, telemetry, session)
     rows = [
         StepRow(
             source=str(getattr(r.source, "value", r.source)),

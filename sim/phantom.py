@@ -243,7 +243,10 @@ class Phantom:
                 wider = 0.15 * min(checks // 5, 2)
                 depth, bend = a.entry_depth_mm - rng.uniform(20.0, 30.0), rng.uniform(0.25, 0.5) + wider
             elif stage is Stage.LUMEN_TRAVERSAL:
-                depth, bend = a.entry_depth_mm + rng.uniform(2.0, 5.0), rng.uniform(0.04, 0.22)
+                # In a duct that forward alone gets through from such starts, later tries point farther
+                # off its axis, at the wall (seed 3117: from 3 of 11 lumen starts forward reached the stone).
+                wider = 0.12 * min(checks // 5, 3)
+                depth, bend = a.entry_depth_mm + rng.uniform(2.0, 5.0), rng.uniform(0.04, 0.22) + wider
             else:  # where the stone stays hidden (a stricture, a bend), later tries start nearer it
                 nearer = 6.0 * min(attempt // 20, 2) / 2.0
                 depth = a.entry_depth_mm + a.calculus_sigma - rng.uniform(13.0 - nearer, 21.0 - nearer)

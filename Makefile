@@ -93,7 +93,7 @@ EVAL_LIMITS := --deadline 0.45 --infra-retries 2 --edge-set camera.max_frame_age
 	--edge-set camera.first_frame_timeout_s=40
 eval-check: setup
 	$(VENV)/bin/bilivla data generate artifacts/eval-data --frames 1000 --workers 2 --overwrite
-	$(VENV)/bin/bilivla eval --backend reference --dataset artifacts/eval-data --seed 2112 $(EVAL_LIMITS) --out artifacts/eval-check
+	$(VENV)/bin/bilivla eval --backend reference --dataset artifacts/eval-data --seed 3117 $(EVAL_LIMITS) --out artifacts/eval-check
 
 ## Regenerate the protobuf code (committed; tests/test_protos.py checks it is current).
 proto: setup

@@ -64,6 +64,7 @@ deploy-check: setup
 SOAK_S ?= 600
 bench: setup
 	$(PY) bench/loop_latency.py --out artifacts/bench/loop_latency.json
+	$(PY) bench/request_paths.py --out artifacts/bench/request_paths.json
 	$(PY) bench/edge_soak.py --duration $(SOAK_S) --out artifacts/bench/edge_soak.json
 	$(PY) bench/decision_signing.py --out artifacts/bench/decision_signing.json
 	$(PY) bench/sim_observe.py --out artifacts/bench/sim_observe.json

@@ -3,8 +3,10 @@
 Measured side by side in one run, on loopback, for 640×480 frames:
 
 1. edge-added overhead per step — JPEG encode + request/reply transport + decision validation + CAN
-   send — over our Zenoh querier and over websockets + msgpack (openpi's policy-server transport),
-   with a server that answers at once (so the server's compute is not in the number);
+   send — over our Zenoh querier (both sessions clients of one router; the deployment's layout, a
+   router on each side; peer to peer) and over websockets + msgpack (openpi's policy-server
+   transport), with a server that answers at once (so the server's compute is not in the number);
+   ``bench/request_paths.py`` compares the request path's options with the server in its own process;
 2. wall contact → backward set-point accepted by the simulated drive (target ≤ 33 ms, one frame);
 3. deadline miss → fallback set-point accepted by the simulated drive, after the deadline (≤ 5 ms);
    rows 2 and 3 with the edge agent in a process of its own, on a cart's interfaces (CAN over socketcand,
@@ -81,14 +83,16 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
     motors = CanopenMotorBus(can_config)
     motors.connect()
     motors.enable()
-    zpair, ppair, wpair = ZenohPair(), ZenohPair(via_router=False), WebsocketPair()
+    zpair, dpair, ppair, wpair = ZenohPair(), ZenohPair(routers=2), ZenohPair(routers=0), WebsocketPair()
     names = (
         "encode",
         "zenoh_transport",
+        "zenoh_two_routers_transport",
         "zenoh_peer_transport",
         "ws_transport",
         "can_send",
         "zenoh_total",
+        "zenoh_two_routers_total",
         "zenoh_peer_total",
         "ws_total",
     )
@@ -138,11 +142,14 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
             for _ in range(block):
                 zenoh_step(zpair, "zenoh_transport", "zenoh_total", keep)
             for _ in range(block):
+                zenoh_step(dpair, "zenoh_two_routers_transport", "zenoh_two_routers_total", keep)
+            for _ in range(block):
                 zenoh_step(ppair, "zenoh_peer_transport", "zenoh_peer_total", keep)
             for _ in range(block):
                 ws_step(keep)
     finally:
         zpair.close()
+        dpair.close()
         ppair.close()
         wpair.close()
         motors.close()
@@ -336,10 +343,12 @@ def main() -> None:
     rows = [
         ("JPEG encode 640×480", o["encode"], ""),
         ("transport: Zenoh querier via a router", o["zenoh_transport"], ""),
+        ("transport: Zenoh querier via two routers", o["zenoh_two_routers_transport"], "(deployed)"),
         ("transport: Zenoh querier peer to peer", o["zenoh_peer_transport"], ""),
         ("transport: websockets + msgpack", o["ws_transport"], ""),
         ("CAN send (4 RPDOs)", o["can_send"], ""),
         ("edge-added overhead, Zenoh via a router", o["zenoh_total"], "p99 ≤ 2"),
+        ("edge-added overhead, Zenoh via two routers", o["zenoh_two_routers_total"], "p99 ≤ 2"),
         ("edge-added overhead, Zenoh peer to peer", o["zenoh_peer_total"], "p99 ≤ 2"),
         ("edge-added overhead, websockets + msgpack", o["ws_total"], "(baseline)"),
         ("wall contact → backward accepted by drive", results["wall_contact_to_backward"], "≤ 33"),
@@ -351,7 +360,7 @@ def main() -> None:
     for name, stats, target in rows:
         print(f"{name:<44}{stats['p50_ms']:>10.3f}{stats['p99_ms']:>10.3f}{target:>14}")
     ratios: dict[str, Any] = {}
-    for name in ("zenoh_transport", "zenoh_peer_transport"):
+    for name in ("zenoh_transport", "zenoh_two_routers_transport", "zenoh_peer_transport"):
         for q in ("p50_ms", "p99_ms"):
             each = [r[name][q] / r["ws_transport"][q] for r in runs]
             summary = {

@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import msgpack
 import zenoh
+from websockets.sync.client import ClientConnection
 from websockets.sync.client import connect as ws_connect
 from websockets.sync.server import ServerConnection
 from websockets.sync.server import serve as ws_serve
@@ -19,7 +20,7 @@ from edge_agent.inference import InferenceClient
 from protos import pb
 from services.config import ZenohConfig
 from services.processes import free_port
-from services.zenoh_session import client_config, open_session, router_config
+from services.zenoh_session import client_config, loopback_endpoint, open_session, router_config
 from tests.sim_harness import PoolServer, decision
 from tests.trust import SERVER_KEY, seal, trust_for
 
@@ -37,21 +38,28 @@ def time_calls(fn: Callable[[], object], count: int, warmup: int = 20) -> list[f
 
 class ZenohPair:
     """A server session (a queryable answering a canned Decision, hashed and signed as the model server's
-    front end does) and the edge's InferenceClient (verifying it), either both clients of a router
-    (``via_router``, the demo's layout: two hops) or two peers on one direct TCP link (like the
-    websocket baseline's single connection)."""
+    front end does) and the edge's InferenceClient (verifying it): both clients of one router
+    (``routers=1``, the demo's layout: two hops), each the client of its own side's router, the cart's
+    linked to the GPU box's (``routers=2``, the deployment's layout: three hops), or two peers on one
+    direct TCP link (``routers=0``, like the websocket baseline's single connection)."""
 
-    def __init__(self, deadline_s: float = 0.25, via_router: bool = True) -> None:
+    def __init__(self, deadline_s: float = 0.25, routers: int = 1) -> None:
         port = free_port()
-        self.router: zenoh.Session | None = None
-        if via_router:
-            self.router = open_session(router_config(port))
-            self.server = open_session(client_config(port))
-            self.edge = open_session(client_config(port))
-        else:
-            endpoint = f"tcp/127.0.0.1:{port}"
+        self.routers: list[zenoh.Session] = []
+        if routers == 0:
+            endpoint = loopback_endpoint(port)
             self.server = open_session(ZenohConfig(mode="peer", listen=[endpoint]))
             self.edge = open_session(ZenohConfig(mode="peer", connect=[endpoint]))
+        else:
+            self.routers.append(open_session(router_config(port)))  # the GPU box's
+            edge_port = port
+            if routers == 2:
+                edge_port = free_port()
+                cart_router = router_config(edge_port)
+                cart_router.connect = [loopback_endpoint(port)]
+                self.routers.append(open_session(cart_router))
+            self.server = open_session(client_config(port))
+            self.edge = open_session(client_config(edge_port))
         # Served like model_server.zenoh_frontend: a thread reading the queryable's FIFO channel.
         self.member = PoolServer(self.server, "bench", pool="bench")
         self.channel = self.member.queryable.handler
@@ -80,9 +88,38 @@ class ZenohPair:
     def close(self) -> None:
         self.client.close()
         self.member.close()
-        for s in (self.edge, self.server, self.router):
-            if s is not None:
-                s.close()
+        for s in (self.edge, self.server, *reversed(self.routers)):
+            s.close()
+
+
+def answer_msgpack(ws: ServerConnection) -> None:
+    """The websocket baseline's server: each msgpack request answered at once with a msgpack decision."""
+    for message in ws:
+        req = msgpack.unpackb(message)
+        ws.send(
+            msgpack.packb(
+                {
+                    "cart_id": req["cart_id"],
+                    "epoch": req["epoch"],
+                    "seq": req["seq"],
+                    "target": "papilla",
+                    "bbox": [0.4, 0.4, 0.2, 0.2],
+                    "action": "forward",
+                    "model": {"name": "bench", "version": "1", "digest": "0"},
+                }
+            )
+        )
+
+
+def ask_msgpack(ws: ClientConnection, jpeg: bytes, seq: int) -> dict[str, object]:
+    """The websocket baseline's request: the frame and its ids in msgpack, the decision back."""
+    ws.send(
+        msgpack.packb(
+            {"cart_id": "cart-1", "epoch": 1, "seq": seq, "stage": "entry", "jpeg": jpeg, "width": 640, "height": 480}
+        )
+    )
+    reply: dict[str, object] = msgpack.unpackb(ws.recv())
+    return reply
 
 
 class WebsocketPair:
@@ -90,45 +127,13 @@ class WebsocketPair:
 
     def __init__(self) -> None:
         port = free_port()
-        self.server = ws_serve(self._handler, "127.0.0.1", port, compression=None, max_size=None)
+        self.server = ws_serve(answer_msgpack, "127.0.0.1", port, compression=None, max_size=None)
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
         self.thread.start()
         self.ws = ws_connect(f"ws://127.0.0.1:{port}", compression=None, max_size=None)
 
-    @staticmethod
-    def _handler(ws: ServerConnection) -> None:
-        for message in ws:
-            req = msgpack.unpackb(message)
-            ws.send(
-                msgpack.packb(
-                    {
-                        "cart_id": req["cart_id"],
-                        "epoch": req["epoch"],
-                        "seq": req["seq"],
-                        "target": "papilla",
-                        "bbox": [0.4, 0.4, 0.2, 0.2],
-                        "action": "forward",
-                        "model": {"name": "bench", "version": "1", "digest": "0"},
-                    }
-                )
-            )
-
     def request(self, jpeg: bytes, seq: int) -> dict[str, object]:
-        self.ws.send(
-            msgpack.packb(
-                {
-                    "cart_id": "cart-1",
-                    "epoch": 1,
-                    "seq": seq,
-                    "stage": "entry",
-                    "jpeg": jpeg,
-                    "width": 640,
-                    "height": 480,
-                }
-            )
-        )
-        reply: dict[str, object] = msgpack.unpackb(self.ws.recv())
-        return reply
+        return ask_msgpack(self.ws, jpeg, seq)
 
     def close(self) -> None:
         self.ws.close()

@@ -23,7 +23,6 @@ writes JSON (``--out``), with the 1-minute load average before and after.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing
 import os
 import platform
@@ -31,6 +30,7 @@ import statistics
 import sys
 import time
 import uuid
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 # imported here (bench_overhead imports its own).
 
 from bench.reaction_rig import EdgeProcess, EdgeWorld, StepRow  # noqa: E402
-from bench.stats import summary_ms  # noqa: E402
+from bench.stats import summary_ms, write_json  # noqa: E402
 from edge_agent.config import CanConfig, EdgeConfig  # noqa: E402
 from edge_agent.motors import CanopenMotorBus  # noqa: E402
 from protos import pb  # noqa: E402
@@ -97,6 +97,7 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
         "ws_total",
     )
     parts: dict[str, list[float]] = {k: [] for k in names}
+    warmup_failures: Counter[str] = Counter()
     seq = 0
 
     def zenoh_step(pair: ZenohPair, transport: str, total: str, keep: bool) -> None:
@@ -110,6 +111,11 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
         )
         result = pair.client.request(obs)  # transport + validation
         t2 = time.perf_counter()
+        if result.decision is None and not keep:
+            # A cold path's first request may miss at load (the two-router pair's first one did at load 9):
+            # counted and reported, never measured; a failure once measuring is an error.
+            warmup_failures[result.failure.value if result.failure else "none"] += 1
+            return
         assert result.decision is not None, result.failure
         motors.send_setpoint(Joints(0.01 * (seq % 2), 0.0, 0.0))
         t3 = time.perf_counter()
@@ -154,7 +160,10 @@ def bench_overhead(count: int, block: int = 25) -> dict[str, Any]:
         wpair.close()
         motors.close()
         cart.stop()
-    return {k: summary_ms(v) for k, v in parts.items()} | {"jpeg_bytes": len(encode_jpeg(frame, 85))}
+    return {k: summary_ms(v) for k, v in parts.items()} | {
+        "jpeg_bytes": len(encode_jpeg(frame, 85)),
+        "warmup_failures": dict(warmup_failures),
+    }
 
 
 def contact_frame(seed: int = 0) -> np.ndarray:
@@ -376,9 +385,7 @@ def main() -> None:
     results["ratios"] = ratios
     results["load_1min_after"] = os.getloadavg()[0]
     print(f"load (1 min) {results['load_1min_before']:.1f} before, {results['load_1min_after']:.1f} after")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
-    print(f"wrote {args.out}")
+    write_json(args.out, results)
 
 
 if __name__ == "__main__":

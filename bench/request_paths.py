@@ -31,7 +31,6 @@ Prints a table and writes JSON (``--out``) with the 1-minute load before and aft
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing
 import os
 import platform
@@ -54,7 +53,7 @@ import zenoh  # noqa: E402
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey  # noqa: E402
 from websockets.sync.client import connect as ws_connect  # noqa: E402
 
-from bench.stats import summary_ms  # noqa: E402
+from bench.stats import summary_ms, write_json  # noqa: E402
 from bench.transport import answer_msgpack, ask_msgpack  # noqa: E402
 from edge_agent.inference import InferenceClient, Replies, Request, check_reply  # noqa: E402
 from protos import pb  # noqa: E402
@@ -490,9 +489,7 @@ def main() -> None:
         if isinstance(stats, dict):
             print(f"cost: {name:<28}{stats['p50_ms']:>9.3f}{stats['p99_ms']:>9.3f}")
     print(f"load (1 min) {results['load_1min_before']:.1f} before, {results['load_1min_after']:.1f} after")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
-    print(f"wrote {args.out}")
+    write_json(args.out, results)
 
 
 if __name__ == "__main__":

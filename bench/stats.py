@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 from services.stats import percentile
 
@@ -27,3 +30,10 @@ def summary_ms(values: Sequence[float]) -> dict[str, float]:
         "mean_ms": round(statistics.fmean(ms), 3),
         "max_ms": round(max(ms), 3),
     }
+
+
+def write_json(path: Path, results: dict[str, Any]) -> None:
+    """A bench's results as indented JSON at ``path`` (its folder made), and a line saying where."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(results, indent=2))
+    print(f"wrote {path}")

@@ -39,6 +39,9 @@ await runInBrowser(async (browser) => {
   await page.fill("#token", token);
   await page.click("#login-submit");
   await page.waitForSelector("#estop", { timeout: 10_000 });
+  // #estop is in the markup, so it is there before the page's module script (console.js and its import
+  // overlay.js) has run: wait for the script before asking it anything (window.__bilivla is its own).
+  await until(page, () => window.__bilivla !== undefined, "the console's script on the page after the login", 10_000);
   await until(page, () => window.__bilivla.edgeOk(), "the edge on the page after the login", 15_000);
   const cookies = await context.cookies();
   const session = cookies.find((c) => c.name === "bilivla_console_session");

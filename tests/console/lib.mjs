@@ -68,11 +68,16 @@ export function watchErrors(page) {
   return { errors, expected, setAllow: (fn) => { allow = fn; } };
 }
 
-/** Wait until `fn(window.__bilivla)` is true in the page. */
+/** Wait until `fn(window.__bilivla)` is true in the page. A predicate that throws (e.g. it reads
+ * window.__bilivla before the console's module script has run) ends the wait at once: the error says
+ * so, and only a real timeout is reported as one. */
 export async function until(page, fn, what, timeout = 10_000, arg = null) {
   try {
     await page.waitForFunction(fn, arg, { timeout, polling: 10 });
   } catch (err) {
+    const why = err && err.name === "TimeoutError"
+      ? `timed out after ${timeout} ms`
+      : `failed (${String((err && err.message) || err).split("\n")[0]})`;
     const snap = await page.evaluate(() => {
       const d = window.__bilivla;
       if (!d) return "no console script on the page";
@@ -81,7 +86,7 @@ export async function until(page, fn, what, timeout = 10_000, arg = null) {
         wsOpens: d.wsOpens, wsCloses: d.wsCloses, messages: d.messages, t_ms: Math.round(performance.now()),
       });
     }).catch((e) => `? (${e})`);
-    throw new Error(`timed out after ${timeout} ms waiting for ${what} (page status: ${snap})`);
+    throw new Error(`${why} waiting for ${what} (page status: ${snap})`);
   }
 }
 

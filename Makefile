@@ -6,7 +6,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-dev
 
 .PHONY: setup demo test test-slow lint bench bench-learning eval-check soak proto clean images images-check lock \
-	lock-check deploy-check test-console-login
+	lock-check deploy-check
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,12 +26,6 @@ demo: setup
 ## The whole test suite (unit, integration on loopback Zenoh and virtual CAN, the demo itself).
 test: setup
 	HF_HUB_OFFLINE=1 $(PY) -m pytest -q
-
-## The console's HTTPS login in Chromium: an OPEN DEFECT, out of make test until it is fixed. The page's
-## module import of /static/overlay.js sometimes never completes over HTTPS (about half the runs on an idle
-## machine at stop 21; the request log is in the test's node.log), so the console never connects.
-test-console-login: setup
-	HF_HUB_OFFLINE=1 $(PY) -m pytest -q -m own_process
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -243,10 +243,6 @@ def test_plain_http_gets_nothing_from_the_tls_console(served: Served) -> None:
 
 
 # ----------------------------------------------------------------------------------------- in Chromium
-# Failed inside the full suite in 2 of 3 CI runs here (no status on the page after the login), never
-# alone or beside test_console.py: cause unknown, an open defect. Until it is found, make test runs it in
-# a pytest process of its own.
-@pytest.mark.own_process
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_console_login_in_chromium(served: Served, tmp_path: Path) -> None:

@@ -360,8 +360,19 @@ def test_ctrl_c_stops_every_process_of_the_run(tmp_path: Path) -> None:
     time.sleep(1.5)  # into the trial
     pids = _pids(tmp_path)
     assert len(pids) == 3 and all(process_alive(p) for p in pids), pids
+    interrupted = time.monotonic()
     run.send_signal(signal.SIGINT)
-    run.wait(timeout=30)
+    try:
+        run.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        # Once in CI (stop 22, load about 2) the run had not ended 30 s after Ctrl-C; cause unknown, and
+        # its logs were gone by the time they were looked for: the failure now carries them.
+        run.kill()
+        output = run.communicate()[0].decode(errors="replace")
+        logs = {f.name: f.read_text(errors="replace").splitlines()[-8:] for f in (tmp_path / "logs").glob("*.log")}
+        alive = [p for p in pids if process_alive(p)]
+        pytest.fail(f"not ended 30 s after Ctrl-C; alive {alive}; output:\n{output[-3000:]}\nlogs: {logs}")
+    print(f"the run ended {time.monotonic() - interrupted:.1f} s after Ctrl-C")
     end = time.monotonic() + 15
     while [p for p in pids if process_alive(p)] and time.monotonic() < end:
         time.sleep(0.1)

@@ -420,15 +420,18 @@ def test_stop_during_the_cohort_wait_ends_the_worker_cleanly() -> None:
     hook = threading.excepthook
     threading.excepthook = lambda args: errors.append(args.exc_value)
     try:
-        engine = _engine(ScriptedBackend(), CollectorRegistry(), cohort_wait_s=5.0)
+        engine = Engine(ScriptedBackend(), "gpu-1", ServerMetrics(CollectorRegistry()), cohort_wait_s=5.0)
         first: list[pb.Decision] = []
+        # Both queued before the worker starts, so that they are one batch: submitted to a running
+        # worker, cart-a was sometimes taken alone, and cart-b then waited the whole 5 s cohort wait
+        # for it (CI at stop 22: "timed out after 5 s waiting for the first two decisions").
         engine.submit(_observation(1, cart_id="cart-a"), first.append)
         engine.submit(_observation(2, cart_id="cart-b"), first.append)
+        engine.start()
         wait_for(lambda: len(first) == 2, 5, "the first two decisions")
-        last = set(engine._last_carts)
-        waiting_cart = "cart-a" if len(last) == 2 else ({"cart-a", "cart-b"} - last).pop()
+        assert engine._last_carts == {"cart-a", "cart-b"}
         queued: list[pb.Decision] = []
-        engine.submit(_observation(3, cart_id=waiting_cart), queued.append)
+        engine.submit(_observation(3, cart_id="cart-a"), queued.append)
         time.sleep(0.2)  # the worker now waits (up to 5 s) for the other cart of the last batch
         assert queued == []
         started = time.monotonic()

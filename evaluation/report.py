@@ -835,8 +835,12 @@ def eval_command(
         typer.echo(f"error: --beside: {exc}", err=True)
         raise typer.Exit(2) from exc
     if threading.current_thread() is threading.main_thread():
-        # SIGTERM as Ctrl-C: the processes started for the run are stopped on the way out.
+        # SIGTERM as Ctrl-C: the processes started for the run are stopped on the way out. SIGINT is set
+        # too: Python installs its Ctrl-C handler only when SIGINT was not ignored at start, and a
+        # process started in the background of a non-interactive shell inherits it ignored (CI at stop
+        # 22: the run went on through two more trials after Ctrl-C, test_ctrl_c_stops_every_process).
         signal.signal(signal.SIGTERM, signal.default_int_handler)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     began = time.monotonic()
     try:
         result, files, others = run_eval(

@@ -409,7 +409,12 @@ def test_closed_loop_carts_are_batched_together() -> None:
     served = list(answered[:20])
     engine.stop()  # a resubmitted request still queued is answered "shutting down": not one of the 20
     assert all(d.status == pb.DECISION_OK for d in served), [d.status for d in served]
-    assert all(d.status == pb.DECISION_SERVER_ERROR for d in answered[20:]), answered[20:]
+    # After the 20th answer the other cart's resubmitted request may already be in a batch being served:
+    # stop() lets that batch finish (CI at stop 22: seq 21 answered OK in a batch of 2); one still queued
+    # is answered "shutting down". Never more than the one batch in flight.
+    late = answered[20:]
+    assert all(d.status in (pb.DECISION_OK, pb.DECISION_SERVER_ERROR) for d in late), late
+    assert sum(d.status == pb.DECISION_OK for d in late) <= 2, late
     assert backend.batches[1:10] == [2] * 9, backend.batches
 
 

@@ -51,13 +51,14 @@ class RigError(AssertionError):
 
 
 class RigProcess:
-    """A ``drive_rig`` process started by the driver; ``expect`` reads its events in order."""
+    """A rig process (``python -m MODULE ROLE …``, ``bench.drive_rig`` by default) started by the driver;
+    ``expect`` reads its events in order."""
 
-    def __init__(self, role: str, *arguments: str, log: Path) -> None:
+    def __init__(self, role: str, *arguments: str, log: Path, module: str = "bench.drive_rig") -> None:
         self.log = log
         self._stderr: IO[str] = log.open("w")
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "bench.drive_rig", role, *arguments],
+            [sys.executable, "-m", module, role, *arguments],
             cwd=ROOT,
             env={**os.environ, "PYTHONPATH": str(ROOT)},
             stdin=subprocess.PIPE,

@@ -26,9 +26,8 @@ interpreter lock, which is not the edge a cart runs.
 from __future__ import annotations
 
 import json
-import queue
-import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
@@ -40,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from bench.drive_rig import RigProcess, close_in_order, say, until_quit
 from protos import pb
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,76 +164,35 @@ class EdgeWorld:
 
 
 class EdgeProcess:
-    """``python -m bench.reaction_rig SETTINGS_JSON``: the edge in a process of its own (started as
-    ``subprocess`` starts the product's processes, not forked from this one). It says
-    ``{"event": "ready"}`` once autonomous; ``finish`` tells it to stop and reads what it recorded."""
+    """``python -m bench.reaction_rig SETTINGS_JSON``: the edge in a process of its own, a
+    ``bench.drive_rig.RigProcess`` (started as ``subprocess`` starts the product's processes, not forked
+    from this one; its stderr in a log file). It says ``{"event": "ready"}`` once autonomous; ``finish``
+    tells it to stop and reads what it recorded."""
 
     def __init__(self, settings: dict[str, Any], timeout_s: float = 60.0) -> None:
         self.timeout_s = timeout_s
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "bench.reaction_rig", json.dumps(settings)],
-            cwd=ROOT,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self._lines: queue.Queue[str | None] = queue.Queue()
-        self._stderr: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-        threading.Thread(target=self._read_stderr, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.process.stdout is not None
-        for line in self.process.stdout:
-            self._lines.put(line)
-        self._lines.put(None)
-
-    def _read_stderr(self) -> None:
-        assert self.process.stderr is not None
-        for line in self.process.stderr:
-            self._stderr.append(line)
-            del self._stderr[:-20]
-
-    def _expect(self, event: str) -> dict[str, Any]:
-        end = time.monotonic() + self.timeout_s
-        while (left := end - time.monotonic()) > 0:
-            try:
-                line = self._lines.get(timeout=left)
-            except queue.Empty:
-                break
-            if line is None:
-                break
-            message: dict[str, Any] = json.loads(line)
-            if message.get("event") == "error":
-                raise RuntimeError(f"the edge process failed: {message['error']}")
-            if message.get("event") == event:
-                return message
-        self.process.kill()
-        raise RuntimeError(f"the edge process did not say {event!r}; its stderr ends: {''.join(self._stderr)}")
+        self._logs = tempfile.TemporaryDirectory(prefix="bilivla-rig-edge-")
+        log = Path(self._logs.name) / "edge.log"
+        self._rig = RigProcess(json.dumps(settings), log=log, module="bench.reaction_rig")
 
     def wait_ready(self) -> None:
-        self._expect("ready")
+        self._rig.expect("ready", self.timeout_s)
 
     def finish(self) -> dict[str, Any]:
         """Stop the edge; what it recorded: ``steps`` (StepRow values), ``sched_fifo``, and
         ``simulated_modules`` (any module of sim/ or tests/ the edge's process imported: none)."""
-        assert self.process.stdin is not None
-        self.process.stdin.write("quit\n")
-        self.process.stdin.flush()
-        result = self._expect("result")
-        self.process.wait(timeout=10)
+        self._rig.send("quit")
+        try:
+            result = self._rig.expect("result", self.timeout_s)
+        finally:
+            self._rig.close()
+            self._logs.cleanup()
         return result | {"steps": [StepRow(**row) for row in result["steps"]]}
-
-
-def _say(event: str, **fields: Any) -> None:
-    print(json.dumps({"event": event, **fields}), flush=True)
 
 
 def _run_edge(settings: dict[str, Any]) -> None:
     """The edge process: the agent with a cart's interfaces, enabled in entry navigation, stepping until
     ``quit`` on stdin; then says what each step recorded."""
-    from bench.drive_rig import close_in_order, until_quit
     from edge_agent.agent import EdgeAgent
     from edge_agent.camera import open_camera
     from edge_agent.config import EdgeConfig
@@ -274,7 +233,7 @@ def _run_edge(settings: dict[str, Any]) -> None:
         if agent.supervisor.state.mode.value != "autonomous":
             raise RuntimeError(f"the edge refused autonomy: {agent.supervisor.state.refused}")
         freeze_startup_objects()  # as apps.edge.run_edge does
-        _say("ready")
+        say("ready")
         until_quit()
     finally:
         close_in_order(agent, telemetry, session)
@@ -291,14 +250,14 @@ def _run_edge(settings: dict[str, Any]) -> None:
         for r in records
     ]
     simulated = sorted(m for m in sys.modules if m == "sim" or m.startswith(("sim.", "tests")))
-    _say("result", steps=[asdict(row) for row in rows], sched_fifo=realtime, simulated_modules=simulated)
+    say("result", steps=[asdict(row) for row in rows], sched_fifo=realtime, simulated_modules=simulated)
 
 
 def main() -> None:
     try:
         _run_edge(json.loads(sys.argv[1]))
-    except Exception as exc:  # said to the bench, which raises it with this text
-        _say("error", error=f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # the bench's RigError ends with this process's stderr
+        say("error", error=f"{type(exc).__name__}: {exc}")  # the traceback follows on stderr, in the log
         raise
 
 

@@ -21,6 +21,14 @@ samples parse and at least ``--action-signal`` of the groups hold differing acti
 one with the most signal). The gain of each reward term (R_bbox, R_act, R_fmt: eq. 4–7) over the run is
 its mean over the last tenth of the steps minus the first tenth, from GRPO's metrics log.
 
+GRPO samples as the recipe says: the tiny recipe samples within the decision grammar, by the server's
+own decoder (``grpo.constrained``, see ``training.grpo``), because the tiny model's unconstrained
+samples never parse; R_fmt is then 1 throughout and its gain 0 by construction.
+
+``--reuse-sft`` takes the SFT stage an earlier run finished in the same ``--work`` folder (its
+``sft_result.json``, adapter and registry version) instead of training it again; its recorded time
+counts against the budget, so GRPO gets what an unbroken run would have left it.
+
 Each trained adapter is packed into a registry in the work folder (``<work>/registry``, versions
 ``bilivla/sft`` and ``bilivla/grpo``: what ``bilivla eval`` serves for the closed-loop rows of Table 1)
 and evaluated loaded from there, the way the server loads it. Results go to stdout and ``--out``
@@ -31,6 +39,7 @@ recorded at the start and the end), so they are indications.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -52,10 +61,11 @@ from model_server.registry import Registry, backend_options, verify
 from services.domain import Box, Stage
 from training.common import PackTarget, load_recipe
 from training.grpo import probe_temperatures, train_grpo
-from training.sft import train_sft
+from training.sft import SFTResult, train_sft
 
 ROOT = Path(__file__).resolve().parents[1]
 HELD_OUT = "test"
+log = logging.getLogger("bilivla.bench.learning")
 
 
 def majority_baselines(dataset: Path) -> dict[str, Any]:
@@ -79,6 +89,25 @@ def majority_baselines(dataset: Path) -> dict[str, Any]:
         "task_majority_actions": per_task,
         "task_majority": constant(per_task),
     }
+
+
+def finished_sft(out_dir: Path, registry: Path) -> SFTResult:
+    """The SFT stage an earlier run of this benchmark finished in ``out_dir`` (``--reuse-sft``: its
+    ``sft_result.json``, its adapter, its registry version); raises ``SystemExit`` when any is missing."""
+    path = out_dir / "sft_result.json"
+    if not path.is_file():
+        raise SystemExit(f"--reuse-sft: no finished SFT stage in {out_dir} (no sft_result.json)")
+    found = json.loads(path.read_text())
+    version = str(found.get("version") or "")
+    if not version or not (Path(found["adapter_dir"]) / "adapter_config.json").is_file():
+        raise SystemExit(f"--reuse-sft: {path} names no packed adapter")
+    Registry(registry).get(version)  # raises when the registry lacks it
+    fields = {f.name for f in dataclasses.fields(SFTResult)}
+    kept = {k: v for k, v in found.items() if k in fields}
+    kept |= {"out_dir": Path(found["out_dir"]), "adapter_dir": Path(found["adapter_dir"])}
+    kept["validation"] = found.get("validation_scores", {})
+    log.info("reusing the finished SFT stage in %s (%s, %d steps)", out_dir, version, kept["steps"])
+    return SFTResult(**kept)
 
 
 def evaluate_version(registry: Path, ref: str, dataset: Path) -> dict[str, Any]:
@@ -142,8 +171,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     before = evaluate_backend(before_backend, dataset, HELD_OUT)["total"]
 
     sft_started, sft_cpu = time.perf_counter(), time.process_time()
-    sft = train_sft(base, dataset, work / "sft", recipe, PackTarget(registry, "bilivla", "sft"))
-    sft_seconds, sft_cpu_seconds = time.perf_counter() - sft_started, time.process_time() - sft_cpu
+    sft_cpu_seconds: float | None
+    if args.reuse_sft:
+        sft = finished_sft(work / "sft", registry)
+        sft_seconds, sft_cpu_seconds = sft.seconds, None
+        sft_started -= sft_seconds  # the budget counts the reused stage's own time
+    else:
+        sft = train_sft(base, dataset, work / "sft", recipe, PackTarget(registry, "bilivla", "sft"))
+        sft_seconds, sft_cpu_seconds = time.perf_counter() - sft_started, time.process_time() - sft_cpu
     after_sft = evaluate_version(registry, sft.version, dataset)
 
     probe = probe_temperatures(base, sft.adapter_dir, dataset, recipe, args.temperatures)
@@ -188,7 +223,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "sft": {
             "steps": sft.steps,
             "wall_s": round(sft_seconds, 1),
-            "cpu_s": round(sft_cpu_seconds, 1),
+            "cpu_s": round(sft_cpu_seconds, 1) if sft_cpu_seconds is not None else None,
+            "reused": args.reuse_sft,
             "first_loss": sft.losses[0] if sft.losses else None,
             "last_loss": sft.losses[-1] if sft.losses else None,
             "validation": {k: v for k, v in sft.summary().items() if k in ("miou", "pr")},
@@ -233,6 +269,11 @@ def main() -> None:
     parser.add_argument("--sft-steps", type=int, default=0, help="Override sft.max_steps of the config.")
     parser.add_argument("--grpo-steps", type=int, default=0, help="Override grpo.max_steps of the config.")
     parser.add_argument("--work", help="Work folder (default: a new temporary one).")
+    parser.add_argument(
+        "--reuse-sft",
+        action="store_true",
+        help="Take the SFT stage an earlier run finished in the work folder (its time counts in the budget).",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "artifacts" / "bench" / "train_learning.json")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)-7s %(name)s: %(message)s")

@@ -117,7 +117,8 @@ def test_grpo_scores_samples_with_the_samplers_log_probabilities(work: Work) -> 
     from training.common import FrozenVision, forced_prefix, load_policy
     from training.grpo import _Policy, sample_group
 
-    recipe = load_recipe(TINY, {"grpo.temperature": 0.7, "grpo.num_generations": 3, "grpo.max_new_tokens": 8})
+    overrides = {"grpo.temperature": 0.7, "grpo.num_generations": 3, "grpo.max_new_tokens": 8}
+    recipe = load_recipe(TINY, {**overrides, "grpo.constrained": False})  # the paper's Stage II: generate()
     backend = load_policy(work.base, recipe.runtime)
     policy = _Policy(backend, work.root / "random-adapter", recipe.grpo)
     assert policy.parameters and all(".visual." not in n for n, p in policy.model.named_parameters() if p.requires_grad)
@@ -176,6 +177,62 @@ def test_grpo_scores_samples_with_the_samplers_log_probabilities(work: Work) -> 
     assert any(float(g.abs().sum()) > 0 for g in grads.values())
 
 
+def test_constrained_grpo_scores_the_servers_samples_by_the_grammars_distribution(
+    work: Work, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With ``grpo.constrained`` the K samples come from the server's own decoder: every one parses, and
+    the loss's log-probability of each free token is the one the sampler drew it with (the softmax over the
+    tokens the grammar allowed, at the temperature); forced tokens are attended to but not scored."""
+    import torch
+
+    import model_server.backends.qwen_vl as qwen_vl
+    from training.common import forced_prefix, load_policy
+    from training.grpo import _Policy, free_choices, sample_group
+
+    recipe = load_recipe(TINY, {"grpo.temperature": 1.0, "grpo.num_generations": 4, "grpo.max_new_tokens": 64})
+    assert recipe.grpo.constrained  # the tiny recipe's setting
+    backend = load_policy(work.base, recipe.runtime)
+    policy = _Policy(backend, work.root / "random-adapter", recipe.grpo)
+    row = load_rows(work.dataset, "train", limit=1)[0]
+    drawn: list[tuple[torch.Tensor, int]] = []  # each free choice: the allowed tokens' logits and the pick
+    real_choose = qwen_vl._choose
+
+    def spy(values: torch.Tensor, sampling: object, generator: object) -> int:
+        choice = real_choose(values, sampling, generator)  # type: ignore[arg-type]
+        drawn.append((values.clone(), choice))
+        return choice
+
+    monkeypatch.setattr(qwen_vl, "_choose", spy)
+    torch.manual_seed(0)
+    group, texts = sample_group(policy, work.dataset, row, recipe.grpo, forced_prefix(backend))
+    assert all(text.startswith('{"target":"') for text in texts)
+    assert group.rewards[:, 2].tolist() == [1.0] * 4  # R_fmt: every sample parses
+    assert group.attention is not None and group.allowed is not None
+    free = group.mask.sum(1).tolist()
+    assert all(0 < n < a for n, a in zip(free, group.attention.sum(1).tolist(), strict=True))  # forced runs too
+    # The sampler's calls come step by step over the rows still live; rebuild each row's log-probabilities.
+    expected: list[list[float]] = [[] for _ in free]
+    calls = iter(drawn)
+    for step in range(max(free)):
+        for i, n in enumerate(free):
+            if n > step:
+                values, choice = next(calls)
+                expected[i].append(float(torch.log_softmax(values / 1.0, 0)[choice]))
+    assert next(calls, None) is None
+    with torch.no_grad():
+        logps = policy.forward_logps(group, temperature=1.0)
+    for i in range(4):
+        scored = logps[i][group.mask[i].bool()].tolist()
+        assert scored == pytest.approx(expected[i], abs=1e-4)
+    # The same samples drawn again from the same seed; the grammar's walk refuses a token it never allows.
+    torch.manual_seed(0)
+    again, _ = sample_group(policy, work.dataset, row, recipe.grpo, forced_prefix(backend))
+    assert torch.equal(again.completions, group.completions)
+    tokens = [*backend.token_grammar.prefix_ids, backend.image_token_id]
+    with pytest.raises(ValueError, match="leaves the grammar"):
+        free_choices(backend.token_grammar, tokens, 64)
+
+
 @pytest.fixture(scope="module")
 def trained(work: Work) -> Iterator[dict[str, object]]:
     from training.grpo import train_grpo
@@ -210,6 +267,27 @@ def trained(work: Work) -> Iterator[dict[str, object]]:
         PackTarget(registry, "bilivla", "grpo-smoke"),
     )
     yield {"sft": sft, "grpo": grpo, "registry": registry, "seconds": time.perf_counter() - started}
+
+
+@pytest.mark.slow
+def test_the_learning_bench_takes_a_finished_sft_stage_again(work: Work, trained: dict[str, object]) -> None:
+    """``bench/train_learning.py --reuse-sft``: the stage an earlier run finished, read back whole; a folder
+    without one is refused, never trained silently."""
+    from bench.train_learning import finished_sft
+    from training.sft import SFTResult
+
+    sft, registry = trained["sft"], trained["registry"]
+    assert isinstance(sft, SFTResult) and isinstance(registry, Path)
+    again = finished_sft(work.root / "sft", registry)
+    assert (again.version, again.steps, again.adapter_dir, again.seconds) == (
+        sft.version,
+        sft.steps,
+        sft.adapter_dir,
+        sft.seconds,
+    )
+    assert again.validation["frames"] == sft.validation["frames"]
+    with pytest.raises(SystemExit, match="no finished SFT stage"):
+        finished_sft(work.root / "no-such-stage", registry)
 
 
 @pytest.mark.slow

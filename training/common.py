@@ -154,6 +154,9 @@ class GRPOSettings:
     lr_scheduler: str = "linear"
     optimizer: str = "adamw_bnb_8bit"
     max_grad_norm: float = 1.0
+    # Sample within the decision grammar, by the server's decoder (training.grpo's docstring): R_fmt is then
+    # always 1, and the loss scores the free tokens under the grammar's choice. False: the paper's Stage II.
+    constrained: bool = False
     # KL coefficient β against the SFT policy (0: no reference pass, TRL's default).
     beta: float = 0.0
     # Clipping ε of the probability ratio, and updates μ per batch of samples (1: on-policy).

@@ -11,8 +11,18 @@ TRL's rendering, not the server's ``QwenVLBackend.encode`` (forced prefix includ
 runs the same objective itself, on the same prompt path, ~200 lines:
 
 * for each of ``prompts_per_step`` training frames, ``num_generations`` (K) completions are sampled
-  (temperature, top-p; **no grammar**, so R_fmt can be 0) with ``generate`` after the server's prompt,
-  which ends in the forced prefix ``{"target":"``; generation stops at ``<|im_end|>``;
+  (temperature, top-p) after the server's prompt, which ends in the forced prefix ``{"target":"``:
+  - by default (the paper's Stage II) with ``generate`` and **no grammar**, so R_fmt can be 0;
+    generation stops at ``<|im_end|>``;
+  - with ``constrained = true``, by the server's own decoder (``QwenVLBackend.infer_batch`` with a
+    seeded ``Sampling``): only tokens the decision grammar allows, the forced runs fed whole, exactly
+    as a cart's request is decoded at a temperature. Every sample then parses (R_fmt is 1 throughout and
+    carries no signal) and the action and box terms are what the advantages rank. The loss covers the
+    *free* tokens only (a forced token has probability 1), each scored by the softmax over the tokens
+    the grammar allowed there, which is the distribution the sampler drew from (top-p aside: as TRL,
+    the log-probabilities ignore it). Why: a small or young model's unconstrained samples may never
+    parse (the tiny model's did not, at any temperature), and then every reward is 0 and GRPO learns
+    nothing, while serving never sees an unparsed answer;
 * each completion's text (forced prefix + sampled text) gets the paper's reward
   ``R = R_bbox + R_act + R_fmt`` (``training.common.decision_reward``: ``evaluation.metrics.as_decision``
   = strict ``parse_decision``, ``evaluation.metrics.iou``, exact action match);
@@ -45,8 +55,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from model_server.backends.base import Sampling
+from model_server.grammar import TokenGrammar
 from training.common import (
     END_OF_TURN,
     TRAIN_SPLIT,
@@ -58,6 +71,7 @@ from training.common import (
     PackTarget,
     StageResult,
     TrainRecipe,
+    backend_request,
     decision_reward,
     encode_prompt,
     evaluate_split,
@@ -85,11 +99,17 @@ class Group:
     prompt: EncodedPrompt
     features: tuple[torch.Tensor, list[torch.Tensor]]
     completions: torch.Tensor  # K × C token ids, right-padded
-    mask: torch.Tensor  # K × C, 1 on completion tokens (up to and including <|im_end|>)
+    mask: torch.Tensor  # K × C, 1 on the tokens the loss scores (unconstrained: up to and including <|im_end|>)
     rewards: torch.Tensor  # K × 3: R_bbox, R_act, R_fmt
     advantages: torch.Tensor  # K
     old_logps: torch.Tensor | None = None  # K × C, with iterations > 1
     ref_logps: torch.Tensor | None = None  # K × C, with beta > 0
+    # Constrained sampling: 1 on every real completion token (forced ones too), the forward pass's attention;
+    # None: ``mask``.
+    attention: torch.Tensor | None = None
+    # Constrained sampling: K × C × V, the tokens the grammar allowed at each scored position (all True
+    # elsewhere); None: every token but the image pad.
+    allowed: torch.Tensor | None = None
 
 
 @dataclass
@@ -138,7 +158,8 @@ class _Policy:
         k, width = group.completions.shape
         prompt = torch.tensor(group.prompt.ids, device=self.backend.device).unsqueeze(0).expand(k, -1)
         input_ids = torch.cat([prompt, group.completions], dim=1)
-        attention = torch.cat([torch.ones_like(prompt), group.mask], dim=1)
+        completion_attention = group.attention if group.attention is not None else group.mask
+        attention = torch.cat([torch.ones_like(prompt), completion_attention], dim=1)
         logits = self.model(
             input_ids=input_ids,
             attention_mask=attention,
@@ -149,7 +170,10 @@ class _Policy:
             logits_to_keep=width + 1,
         ).logits[:, :-1]  # position t predicts token t + 1
         scaled = logits.float() / temperature
-        scaled[..., self.backend.image_token_id] = float("-inf")  # suppressed in sampling: the same distribution
+        if group.allowed is not None:  # the grammar's choice at each free token: the sampler's distribution
+            scaled = scaled.masked_fill(~group.allowed, float("-inf"))
+        else:
+            scaled[..., self.backend.image_token_id] = float("-inf")  # suppressed in sampling: the same distribution
         logps = torch.log_softmax(scaled, dim=-1)
         return logps.gather(-1, group.completions.unsqueeze(-1)).squeeze(-1)
 
@@ -170,6 +194,8 @@ def sample_group(
     backend = policy.backend
     prompt = encode_prompt(backend, dataset_dir, row)
     features = policy.vision.features(str(row["frame"]), prompt)
+    if settings.constrained:
+        return _sample_constrained(policy, dataset_dir, row, settings, prompt, features)
     input_ids = torch.tensor([prompt.ids], device=backend.device)
     with torch.no_grad(), evaluating(policy.model):
         generated = policy.model.generate(
@@ -198,14 +224,96 @@ def sample_group(
     texts = []
     for ids, end in zip(completions.tolist(), first_end.tolist(), strict=True):
         texts.append(prefix + str(backend.tokenizer.decode(ids[:end])))
+    rewards, advantages = _scored(texts, row, settings)
+    group = Group(prompt, features, completions, mask, rewards, advantages.to(backend.device))
+    return group, texts
+
+
+def _scored(texts: Sequence[str], row: dict[str, Any], settings: GRPOSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each text's reward terms (K × 3: R_bbox, R_act, R_fmt) and the group-relative advantages."""
     parts = [decision_reward(text, row) for text in texts]
     rewards = torch.tensor([[r.bbox, r.action, r.format] for r in parts], dtype=torch.float32)
     total = rewards.sum(1)
     advantages = total - total.mean()
     if settings.scale_rewards:
         advantages = advantages / (total.std() + 1e-4)
-    group = Group(prompt, features, completions, mask, rewards, advantages.to(backend.device))
+    return rewards, advantages
+
+
+def _sample_constrained(
+    policy: _Policy,
+    dataset_dir: Path,
+    row: dict[str, Any],
+    settings: GRPOSettings,
+    prompt: EncodedPrompt,
+    features: tuple[torch.Tensor, list[torch.Tensor]],
+) -> tuple[Group, list[str]]:
+    """K completions from the server's grammar-constrained decoder at the settings' temperature (module
+    docstring), each seeded from torch's generator (``train_grpo`` seeds it: a run is reproducible)."""
+    backend = policy.backend
+    request = backend_request(dataset_dir, row)
+    requests = []
+    for _ in range(settings.num_generations):
+        seed = int(torch.randint(0, 2**31 - 1, ()))
+        sampling = Sampling(temperature=settings.temperature, top_p=settings.top_p, seed=seed)
+        requests.append(replace(request, sampling=sampling, max_tokens=settings.max_new_tokens))
+    with evaluating(policy.model):
+        results = backend.infer_batch(requests)
+    grammar = backend.token_grammar
+    start = len(grammar.prefix_ids)
+    walks = [free_choices(grammar, r.tokens, settings.max_new_tokens) for r in results]
+    k, width = len(results), max(max(len(r.tokens) - start for r in results), 1)
+    vocabulary = backend.module.get_output_embeddings().weight.shape[0]
+    completions = torch.full((k, width), policy.pad_id, dtype=torch.long)
+    attention = torch.zeros((k, width), dtype=torch.long)
+    mask = torch.zeros((k, width), dtype=torch.long)
+    allowed = torch.ones((k, width, vocabulary), dtype=torch.bool)
+    for i, (result, walk) in enumerate(zip(results, walks, strict=True)):
+        tokens = result.tokens[start:]
+        completions[i, : len(tokens)] = torch.tensor(tokens, dtype=torch.long)
+        attention[i, : len(tokens)] = 1
+        for position, ids in walk:
+            mask[i, position] = 1
+            allowed[i, position] = False
+            allowed[i, position, torch.tensor(ids, dtype=torch.long)] = True
+    texts = [r.raw_output for r in results]
+    rewards, advantages = _scored(texts, row, settings)
+    device = backend.device
+    group = Group(
+        prompt,
+        features,
+        completions.to(device),
+        mask.to(device),
+        rewards,
+        advantages.to(device),
+        attention=attention.to(device),
+        allowed=allowed.to(device),
+    )
     return group, texts
+
+
+def free_choices(grammar: TokenGrammar, tokens: Sequence[int], max_tokens: int) -> list[tuple[int, np.ndarray]]:
+    """Where a grammar-constrained completion ``tokens`` (the forced prefix first, as
+    ``BackendResult.tokens``) had a choice: (position after the prefix, the token ids allowed there), by
+    walking the grammar along it again (deterministic: the decoder's own walk). Raises ``ValueError``
+    when the tokens are not a walk of the grammar."""
+    batch = grammar.batch([max_tokens])
+    row = batch.rows[0]
+    start = len(row.tokens)
+    if list(tokens[:start]) != row.tokens:
+        raise ValueError("the completion does not start with the grammar's forced prefix")
+    choices = []
+    while not row.done and len(row.tokens) < len(tokens):
+        (ids,) = batch.masks()
+        if not len(ids):
+            break
+        position = len(row.tokens)
+        choices.append((position - start, ids))
+        batch.accept(0, int(tokens[position]))
+    if row.error or row.tokens != list(tokens):
+        where = len(row.tokens) - 1 if row.error else len(row.tokens)
+        raise ValueError(f"the completion {list(tokens)} leaves the grammar's walk at token {where}")
+    return choices
 
 
 def grpo_loss(policy: _Policy, group: Group, settings: GRPOSettings, tokens_in_step: int) -> dict[str, torch.Tensor]:
@@ -409,4 +517,4 @@ def train_grpo(
     return result
 
 
-__all__ = ["GRPOResult", "Group", "grpo_loss", "probe_temperatures", "sample_group", "train_grpo"]
+__all__ = ["GRPOResult", "Group", "free_choices", "grpo_loss", "probe_temperatures", "sample_group", "train_grpo"]

@@ -91,6 +91,9 @@ class BackendResult:
     error: str = ""
     stats: InferenceStats = InferenceStats()
     cut: bool = False  # stopped at the request's max_tokens before the decision was complete
+    # The completion's token ids (the forced prefix first) of a backend that generates tokens: what
+    # training's GRPO scores the sample by. Never sent to a cart.
+    tokens: tuple[int, ...] = ()
 
 
 # The start of a BackendResult.error for a request cut at its max_tokens (finish_reason "length").

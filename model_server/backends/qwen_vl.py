@@ -469,17 +469,23 @@ class QwenVLBackend(Backend):
 
     def _result(self, batch: GrammarBatch, index: int, stats: InferenceStats) -> BackendResult:
         row = batch.rows[index]
-        raw = str(self.tokenizer.decode(row.tokens))
+        raw, tokens = str(self.tokenizer.decode(row.tokens)), tuple(row.tokens)
         if row.cut:
             error = f"{CUT_AT_MAX_TOKENS}={row.max_tokens} before the decision was complete"
-            return BackendResult(ok=False, raw_output=raw, error=error, stats=stats, cut=True)
+            return BackendResult(ok=False, raw_output=raw, error=error, stats=stats, cut=True, tokens=tokens)
         if row.error:
-            return BackendResult(ok=False, raw_output=raw, error=row.error, stats=stats)
+            return BackendResult(ok=False, raw_output=raw, error=row.error, stats=stats, tokens=tokens)
         parsed = parse_decision(raw)
         if isinstance(parsed, FormatFailure):
-            return BackendResult(ok=False, raw_output=raw, error=parsed.reason, stats=stats)
+            return BackendResult(ok=False, raw_output=raw, error=parsed.reason, stats=stats, tokens=tokens)
         return BackendResult(
-            ok=True, target=parsed.target, box=parsed.box, action=parsed.action, raw_output=raw, stats=stats
+            ok=True,
+            target=parsed.target,
+            box=parsed.box,
+            action=parsed.action,
+            raw_output=raw,
+            stats=stats,
+            tokens=tokens,
         )
 
 

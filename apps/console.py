@@ -76,6 +76,8 @@ log = logging.getLogger("bilivla.console")
 
 STATIC = Path(__file__).with_name("console_static")
 COMMAND_HEADER = "x-bilivla-console"
+# Why a console command was refused (bilivla_console_commands_refused_total's reasons).
+REFUSALS = ("cross_origin", "no_console_header", "not_a_form", "unknown_command")
 
 
 class ConsoleStartError(RuntimeError):
@@ -153,7 +155,7 @@ class Console:
     def __init__(
         self, settings: ConsoleSettings, session: "zenoh.Session", registry: "CollectorRegistry | None" = None
     ) -> None:
-        from prometheus_client import CollectorRegistry
+        from prometheus_client import CollectorRegistry, Counter
 
         from apps.cart_watch import CartWatch
         from services.operator import CartLink
@@ -167,6 +169,14 @@ class Console:
             session_s=settings.session_hours * 3600,
             secure=bool(settings.tls_cert),
         )
+        self.refused = Counter(
+            "bilivla_console_commands_refused_total",
+            "Console commands refused before reaching the cart, by reason: " + ", ".join(REFUSALS) + ".",
+            ["reason"],
+            registry=self.registry,
+        )
+        for reason in REFUSALS:  # series at 0 from the start
+            self.refused.labels(reason=reason)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._viewers: set[_Viewer] = set()
         # Zenoh puts with congestion control BLOCK must never stall the event loop; one thread per
@@ -225,7 +235,7 @@ class Console:
     # ------------------------------------------------------------------ the web app
     def app(self) -> "FastAPI":
         from fastapi import FastAPI, HTTPException, Request, WebSocket
-        from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse
+        from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, RedirectResponse
         from fastapi.staticfiles import StaticFiles
         from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
         from starlette.middleware.trustedhost import TrustedHostMiddleware
@@ -293,10 +303,19 @@ class Console:
             require_session(request, "GET /api/status")
             return JSONResponse(self.snapshot())
 
+        def refuse(request: Request, reason: str, what: str, status: int, detail: str) -> HTTPException:
+            self.refused.labels(reason=reason).inc()
+            origin = request.headers.get("origin")
+            log.warning("console refused %s from %s (origin %s): %s", what, client_of(request), origin, detail)
+            return HTTPException(status, detail)
+
         async def http_command(request: Request, target: ControlCommand | Stage) -> JSONResponse:
-            if not same_origin(request.headers) or COMMAND_HEADER not in request.headers:
-                raise HTTPException(403, f"commands need the page's origin and the {COMMAND_HEADER} header")
-            require_session(request, f"the command {target.value}")
+            what = f"the command {target.value}"
+            if not same_origin(request.headers):
+                raise refuse(request, "cross_origin", what, 403, "commands need the page's own origin")
+            if COMMAND_HEADER not in request.headers:
+                raise refuse(request, "no_console_header", what, 403, f"commands need the {COMMAND_HEADER} header")
+            require_session(request, what)
             client = client_of(request)
             await self.command(target, f"http {client}")
             return JSONResponse({"ok": True, "sent": target.value})
@@ -306,7 +325,7 @@ class Console:
             try:
                 target = parse_command({"control": name})
             except ValueError as exc:
-                raise HTTPException(400, str(exc)) from exc
+                raise refuse(request, "unknown_command", f"the control {name!r}", 400, str(exc)) from exc
             return await http_command(request, target)
 
         @app.post("/api/stage/{name}")
@@ -314,12 +333,31 @@ class Console:
             try:
                 target = parse_command({"stage": name})
             except ValueError as exc:
-                raise HTTPException(400, str(exc)) from exc
+                raise refuse(request, "unknown_command", f"the stage {name!r}", 400, str(exc)) from exc
             return await http_command(request, target)
+
+        @app.post("/api/estop", include_in_schema=False)
+        async def estop_form(request: Request) -> RedirectResponse:
+            # The page's E-STOP is a form that posts here: it stops the cart before the page's script has
+            # run, or where it failed (the script takes the press over once it runs). A browser sends its
+            # Origin with every form post and cannot add our header to one, so here the origin must be
+            # present and the page's own, the body a form, and the session valid as for every command.
+            what = "the form estop"
+            if request.headers.get("origin") is None or not same_origin(request.headers):
+                raise refuse(request, "cross_origin", what, 403, "the E-STOP form needs the page's own origin")
+            kind = request.headers.get("content-type", "").split(";")[0].strip().lower()
+            if kind != "application/x-www-form-urlencoded":
+                raise refuse(request, "not_a_form", what, 415, "the E-STOP form posts a form, nothing else")
+            require_session(request, what)
+            await self.command(ControlCommand.ESTOP, f"form {client_of(request)}")
+            return RedirectResponse("/?estop=sent", status_code=303)  # the page again, showing the edge's mode
 
         @app.websocket("/ws")
         async def ws(websocket: WebSocket) -> None:
             if not same_origin(websocket.headers):
+                self.refused.labels(reason="cross_origin").inc()
+                origin, client = websocket.headers.get("origin"), client_of(websocket)
+                log.warning("console refused the live view (WebSocket) from %s: origin %s", client, origin)
                 await websocket.close(code=1008, reason="cross-origin console connection refused")
                 return
             reason = auth.check(websocket.cookies.get(COOKIE))
@@ -354,6 +392,8 @@ class Console:
                     ack["ok"] = True
                 except (ValueError, AttributeError) as exc:
                     ack["error"] = str(exc)
+                    self.refused.labels(reason="unknown_command").inc()
+                    log.warning("console refused a command from %s: %s", client, exc)
                 except Exception as exc:  # the Zenoh put failed: the operator must know
                     log.exception("command from %s failed", client)
                     ack["error"] = f"not sent: {exc}"

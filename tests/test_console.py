@@ -237,6 +237,50 @@ def test_service_refuses_other_origins(console_service: tuple[str, FakeEdge]) ->
     assert 'id="estop"' in html and "http" not in html.split("<body>")[0].replace('href="data:,"', "")
 
 
+def _metric(host: str, name: str, reason: str) -> float:
+    with urllib.request.urlopen(f"http://{host}/metrics", timeout=5) as reply:
+        text = reply.read().decode()
+    for line in text.splitlines():
+        if line.startswith(f'{name}{{reason="{reason}"}}'):
+            return float(line.rsplit(" ", 1)[1])
+    raise AssertionError(f"{name}{{reason={reason!r}}} not on /metrics")
+
+
+@pytest.mark.timeout(60)
+def test_the_estop_form_stops_from_the_page_only(console_service: tuple[str, FakeEdge]) -> None:
+    """POST /api/estop, the E-STOP's no-script path: a form from the page's own origin stops the cart and
+    sends the browser back to the page; no origin, another origin or a body that is not a form is refused,
+    counted by reason and logged, and sends nothing."""
+    host, edge = console_service
+    refused = "bilivla_console_commands_refused_total"
+
+    def post(headers: dict[str, str], body: bytes = b"") -> tuple[int, str]:
+        request = urllib.request.Request(f"http://{host}/api/estop", data=body, method="POST", headers=headers)
+        opener = urllib.request.build_opener(_NoRedirect)
+        try:
+            with opener.open(request, timeout=5) as reply:
+                return int(reply.status), reply.headers.get("location", "")
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.headers.get("location", "")
+
+    form = {"Content-Type": "application/x-www-form-urlencoded"}
+    assert post(form) == (403, "")  # no Origin: not the page's form
+    assert post({**form, "Origin": "http://evil.example"}) == (403, "")
+    assert post({"Origin": f"http://{host}", "Content-Type": "application/json"}, b"{}") == (415, "")
+    assert _metric(host, refused, "cross_origin") == 2 and _metric(host, refused, "not_a_form") == 1
+    time.sleep(0.3)
+    assert not edge.controls
+    assert post({**form, "Origin": f"http://{host}"}) == (303, "/?estop=sent")
+    wait_for(lambda: len(edge.controls) == 1, 5, "the form's estop on Zenoh")
+    assert edge.controls[0].command == pb.CONTROL_ESTOP and edge.controls[0].operator_id == "console"
+    assert edge.controls[0].reason.startswith("console form ")
+
+
+class _NoRedirect(urllib.request.HTTPRedirectHandler):
+    def redirect_request(self, *args: Any, **kwargs: Any) -> None:
+        return None
+
+
 # ----------------------------------------------------------------------------------------- in Chromium
 @pytest.fixture
 def browser_ready() -> None:
@@ -395,3 +439,35 @@ def test_console_in_chromium(tmp_path: Path) -> None:
     assert any(e["event"] == "override" for e in events)
     for name in ("console.png", "console-override.png", "console-edge-lost.png"):
         assert (SHOTS / name).stat().st_size > 20_000, name
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.usefixtures("browser_ready")
+def test_estop_in_chromium_before_the_script_runs(console_service: tuple[str, FakeEdge], tmp_path: Path) -> None:
+    """With console.js blocked (not yet run, or failed) a click on E-STOP still stops the cart, once, by
+    the page's form; with the script running the click goes over the WebSocket once and the form stays."""
+    host, edge = console_service
+    script = NodeScript(
+        ROOT / "tests" / "console" / "estop_no_script.mjs", {"CONSOLE_URL": f"http://{host}/"}, tmp_path / "node.log"
+    )
+    try:
+        script.wait_for("form-seen", 60)
+        wait_for(lambda: len(edge.controls) >= 1, 5, "the form's estop on Zenoh")
+        time.sleep(0.3)
+        form_controls = list(edge.controls)
+        script.reply("ok")
+        script.wait_for("scripted-seen", 60)
+        wait_for(lambda: len(edge.controls) >= 2, 5, "the page's estop on Zenoh")
+        time.sleep(0.3)
+        script.reply("ok")
+        while (event := script.next(30))["event"] not in ("result", "failed", "exit"):
+            pass
+    finally:
+        code = script.close()
+    events = {e["event"]: e for e in script.seen}
+    assert event["event"] == "result" and code == 0 and event["errors"] == [], (event, script.seen[-4:])
+    assert events["form"]["scripted"] is False and events["form"]["status"] == 303, events["form"]
+    assert [c.command for c in form_controls] == [pb.CONTROL_ESTOP]
+    assert form_controls[0].reason.startswith("console form ")
+    assert events["scripted"]["via"] == ["pointer"] and events["scripted"]["formPosts"] == 0, events["scripted"]
+    assert len(edge.controls) == 2 and not edge.controls[1].reason.startswith("console form ")

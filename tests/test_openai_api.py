@@ -153,6 +153,4 @@ def test_model_selects_a_loaded_version_and_an_unknown_one_is_404(client: openai
 )
 def test_what_is_not_supported_is_a_400_naming_it(client: openai.OpenAI, parameter: str, value: Any) -> None:
     with pytest.raises(openai.BadRequestError, match=parameter):
-        client.chat.completions.create(
-            model="bilivla/1.0", messages=MESSAGES, extra_body=STAGE | {parameter: value}
-        )
+        client.chat.completions.create(model="bilivla/1.0", messages=MESSAGES, extra_body=STAGE | {parameter: value})

@@ -228,6 +228,8 @@ function notice(text, important = false) {
 // ------------------------------------------------------------------------------------------ wiring
 function wire() {
   const stop = $("estop");
+  // The E-STOP is a form for the page without this script (index.html); here each press is sent below.
+  $("estop-form").addEventListener("submit", (ev) => ev.preventDefault());
   // A pointer press acts on pointerdown (like a mushroom button, no wait for the release); the click
   // that follows it is the same press. A click without pointerdown (Enter on the focused button) acts.
   let pointerPressAt = -Infinity;
@@ -452,6 +454,15 @@ function renderJoints(limits, state) {
 }
 
 wire();
+// Back from the no-script E-STOP form (POST /api/estop → /?estop=sent): that press counts as sent, so the
+// button says "waiting for the edge" until the edge shows ESTOP, or NOT CONFIRMED after a second.
+if (new URLSearchParams(location.search).get("estop") === "sent") {
+  lastEstopAt = performance.now();
+  estopFeedback = "sent";
+  diag.estops.push({ t_ms: Date.now(), via: "form" });
+  history.replaceState(null, "", "/");
+  renderEstop();
+}
 connect();
 setInterval(render, 200); // the link timeout must show even when nothing arrives
 render();

@@ -18,10 +18,12 @@ carts seeing a change a few milliseconds apart (each server then briefly carries
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import logging
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
+from types import MappingProxyType
 
 import zenoh
 
@@ -52,8 +54,14 @@ def assign(carts: Iterable[str], servers: Iterable[str]) -> dict[str, str]:
 
 
 def server_for(cart_id: str, carts: Iterable[str], servers: Iterable[str]) -> str | None:
-    """The server that carries ``cart_id`` (counted in the pool even before its own token is seen)."""
-    return assign({*carts, cart_id}, servers).get(cart_id)
+    """The server that carries ``cart_id`` (counted in the pool even before its own token is seen).
+    Asked on every request: the assignment of one membership is computed once and kept (a few of them)."""
+    return _assigned(frozenset({*carts, cart_id}), frozenset(servers)).get(cart_id)
+
+
+@functools.lru_cache(maxsize=16)
+def _assigned(carts: frozenset[str], servers: frozenset[str]) -> Mapping[str, str]:
+    return MappingProxyType(assign(carts, servers))  # shared between callers: read-only
 
 
 class Members:

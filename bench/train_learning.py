@@ -29,6 +29,11 @@ samples never parse; R_fmt is then 1 throughout and its gain 0 by construction.
 ``sft_result.json``, adapter and registry version) instead of training it again; its recorded time
 counts against the budget, so GRPO gets what an unbroken run would have left it.
 
+With ``--closed-loop-trials N`` (default 3) each packed version also runs the closed loop through
+``bilivla eval`` (the deployed stack at 2 Hz, N trials per task, a new anatomy per trial, seed 3117,
+Table 1's deviations: ``CLOSED_LOOP_ARGS``), and its SR per task goes in the report; Table 1's rows
+are the same run with ``--trials 11`` (docs/evaluation.md).
+
 Each trained adapter is packed into a registry in the work folder (``<work>/registry``, versions
 ``bilivla/sft`` and ``bilivla/grpo``: what ``bilivla eval`` serves for the closed-loop rows of Table 1)
 and evaluated loaded from there, the way the server loads it. Results go to stdout and ``--out``
@@ -44,6 +49,8 @@ import json
 import logging
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from collections import Counter
@@ -116,6 +123,36 @@ def evaluate_version(registry: Path, ref: str, dataset: Path) -> dict[str, Any]:
     backend = QwenVLBackend(**backend_options(manifest, registry), device="cpu")  # type: ignore[arg-type]
     backend.load()
     return evaluate_backend(backend, dataset, HELD_OUT)["total"]
+
+
+# The closed loop's protocol deviations on this 2-core host (Table 1's, docs/evaluation.md): the tiny
+# model's decisions take ~0.15 s here when idle, more beside the simulator, so the deadline is 0.45 s of the
+# 2 Hz step, and the frame age, the drives' heartbeat and the first frame are as loose as Table 1's.
+CLOSED_LOOP_ARGS = (
+    "--deadline", "0.45", "--infra-retries", "2", "--no-baselines",
+    "--edge-set", "camera.max_frame_age_s=1.0", "--edge-set", "can.heartbeat_period_s=0.3",
+    "--edge-set", "camera.first_frame_timeout_s=40",
+)  # fmt: skip
+
+
+def closed_loop(registry: Path, ref: str, trials: int, seed: int, out: Path) -> dict[str, Any]:
+    """SR of a registry version through ``bilivla eval`` (the deployed stack at 2 Hz, ``trials`` per
+    task, a new anatomy per trial, seed ``seed``): per task and total, successes / trials, with the
+    decision latency and the trials lost to infrastructure. Raises ``RuntimeError`` when the run fails."""
+    command = [
+        sys.executable, "-m", "apps.cli", "eval", "--backend", "qwen-vl",
+        f"--serve-arg=--registry={registry}", f"--serve-arg=--version={ref}",
+        "--trials", str(trials), "--seed", str(seed), *CLOSED_LOOP_ARGS, "--out", str(out),
+    ]  # fmt: skip
+    log.info("closed loop of %s: %s", ref, " ".join(command))
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    (out / "eval.log").parent.mkdir(parents=True, exist_ok=True)
+    (out / "eval.log").write_text(done.stdout + done.stderr)
+    if done.returncode != 0 or not (out / "results.json").is_file():
+        raise RuntimeError(f"bilivla eval of {ref} failed ({done.returncode}): see {out / 'eval.log'}")
+    summary = json.loads((out / "results.json").read_text())["summary"]
+    keep = ("trials", "successes", "sr", "infrastructure_failures", "latency_ms_p50", "latency_ms_p99", "end_reasons")
+    return {task: {k: row.get(k) for k in keep} for task, row in summary.items()}
 
 
 def choose_temperature(probe: list[dict[str, float]], action_signal: float) -> float:
@@ -193,6 +230,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     grpo_seconds, grpo_cpu_seconds = time.perf_counter() - grpo_started, time.process_time() - grpo_cpu
     after_grpo = evaluate_version(registry, grpo.version, dataset)
+    loops: dict[str, Any] = {}
+    if args.closed_loop_trials:
+        for stage_name, version in (("after_sft", sft.version), ("after_grpo", grpo.version)):
+            where = work / "closed-loop" / stage_name
+            loops[stage_name] = closed_loop(registry, version, args.closed_loop_trials, args.closed_loop_seed, where)
 
     def figures(total: dict[str, Any]) -> dict[str, Any]:
         return {"pr": total["pr"], "miou": total["miou"], "format_failures": total["format_failures"]}
@@ -220,6 +262,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "before_training": figures(before),
         "after_sft": figures(after_sft),
         "after_grpo": figures(after_grpo),
+        "closed_loop": {
+            "trials_per_task": args.closed_loop_trials,
+            "seed": args.closed_loop_seed,
+            "deviations": list(CLOSED_LOOP_ARGS),
+            **loops,
+        },
         "sft": {
             "steps": sft.steps,
             "wall_s": round(sft_seconds, 1),
@@ -268,6 +316,13 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="Dataset generation processes.")
     parser.add_argument("--sft-steps", type=int, default=0, help="Override sft.max_steps of the config.")
     parser.add_argument("--grpo-steps", type=int, default=0, help="Override grpo.max_steps of the config.")
+    parser.add_argument(
+        "--closed-loop-trials",
+        type=int,
+        default=3,
+        help="Trials per task of bilivla eval after SFT and after GRPO, for SR (0: none; Table 1: 11).",
+    )
+    parser.add_argument("--closed-loop-seed", type=int, default=3117, help="bilivla eval's seed (no test uses it).")
     parser.add_argument("--work", help="Work folder (default: a new temporary one).")
     parser.add_argument(
         "--reuse-sft",
@@ -290,6 +345,17 @@ def main() -> None:
     print(f"held-out split {HELD_OUT!r}: {report['dataset']['frames'][HELD_OUT]} frames")
     for label, row in rows:
         print(f"  {label:<40} PR {100 * row['pr']:6.2f} %   mIoU {row['miou']:.4f}   failures {row['format_failures']}")
+    loops = report["closed_loop"]
+    for stage_name in ("after_sft", "after_grpo"):
+        if stage_name in loops:
+            rows = [(task, row) for task, row in loops[stage_name].items() if task != "total"]
+            cells = ", ".join(f"{task} {row['successes']}/{row['trials']}" for task, row in rows)
+            total = loops[stage_name]["total"]
+            print(
+                f"  closed loop {stage_name:<11} SR {100 * total['sr']:6.2f} % ({total['successes']}/{total['trials']}:"
+                f" {cells}); decision p50 {total['latency_ms_p50']} ms; infrastructure-lost"
+                f" {total['infrastructure_failures']}"
+            )
     print(f"GRPO temperature {report['grpo_temperature']} (probe: {report['temperature_probe']})")
     for term, gain in report["grpo_term_gains"].items():
         if isinstance(gain, dict):

@@ -69,7 +69,7 @@ from services.wire import PreviewTag
 if TYPE_CHECKING:
     import zenoh
     from fastapi import FastAPI, WebSocket
-    from prometheus_client import CollectorRegistry
+    from prometheus_client import CollectorRegistry, Counter
 
 
 log = logging.getLogger("bilivla.console")
@@ -127,6 +127,21 @@ def parse_command(message: dict[str, Any]) -> ControlCommand | Stage:
     raise ValueError("a command names either 'control' or 'stage'")
 
 
+def refused_commands(registry: "CollectorRegistry") -> "Counter":
+    """``bilivla_console_commands_refused_total`` on ``registry``, every reason's series at 0."""
+    from prometheus_client import Counter
+
+    counter = Counter(
+        "bilivla_console_commands_refused_total",
+        "Console commands refused before reaching the cart, by reason: " + ", ".join(REFUSALS) + ".",
+        ["reason"],
+        registry=registry,
+    )
+    for reason in REFUSALS:
+        counter.labels(reason=reason)
+    return counter
+
+
 def same_origin(headers: Any) -> bool:
     """True when a request carries no Origin (not a browser) or the page's own origin."""
     origin = headers.get("origin")
@@ -155,7 +170,7 @@ class Console:
     def __init__(
         self, settings: ConsoleSettings, session: "zenoh.Session", registry: "CollectorRegistry | None" = None
     ) -> None:
-        from prometheus_client import CollectorRegistry, Counter
+        from prometheus_client import CollectorRegistry
 
         from apps.cart_watch import CartWatch
         from services.operator import CartLink
@@ -169,14 +184,7 @@ class Console:
             session_s=settings.session_hours * 3600,
             secure=bool(settings.tls_cert),
         )
-        self.refused = Counter(
-            "bilivla_console_commands_refused_total",
-            "Console commands refused before reaching the cart, by reason: " + ", ".join(REFUSALS) + ".",
-            ["reason"],
-            registry=self.registry,
-        )
-        for reason in REFUSALS:  # series at 0 from the start
-            self.refused.labels(reason=reason)
+        self.refused = refused_commands(self.registry)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._viewers: set[_Viewer] = set()
         # Zenoh puts with congestion control BLOCK must never stall the event loop; one thread per

@@ -157,6 +157,7 @@ def all_expressions() -> list[tuple[str, str]]:
 def _registries() -> list[CollectorRegistry]:
     """The edge's (with its recorder), the server's and the console's registries, one observation on
     every metric that has labels and does not start its series at 0 itself."""
+    from apps.console import refused_commands
     from apps.console_auth import ConsoleAuth
     from edge_agent.config import RecorderConfig
     from edge_agent.recorder import FlightRecorder
@@ -175,6 +176,7 @@ def _registries() -> list[CollectorRegistry]:
     server.model_info.info({"name": "reference", "version": "0", "digest": "sha256:0"})
     console = CollectorRegistry()
     ConsoleAuth("token", console, session_s=1, secure=False)  # its counters start at 0 for every reason
+    refused_commands(console)  # so do these
     return [edge.registry, server.registry, console]
 
 

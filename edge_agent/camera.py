@@ -51,6 +51,9 @@ class Frame:
     image: np.ndarray  # H×W×3 uint8, BGR (OpenCV order)
     captured_mono: float  # time.monotonic() when it was captured (CLOCK_MONOTONIC: one clock per host)
     index: int  # the camera's frame number, increasing per source (the ring's frame id for ``shm``)
+    # time.monotonic() when the edge received it (0: not known). Capture to arrival is the camera's own
+    # latency (exposure, readout, transfer; the simulator's render), which no step can shorten.
+    arrived_mono: float = 0.0
 
     def age_s(self, now: float | None = None) -> float:
         return (time.monotonic() if now is None else now) - self.captured_mono
@@ -99,7 +102,8 @@ class CameraSource(ABC):
         image = self._grab()
         if image is None:
             return None
-        frame = Frame(image, started if self.stamp_before_grab else time.monotonic(), self._index)
+        now = time.monotonic()
+        frame = Frame(image, started if self.stamp_before_grab else now, self._index, now)
         self._index += 1
         return frame
 
@@ -308,7 +312,7 @@ class ShmCamera(CameraSource):
                 self._follow_restarted_writer()
             return None
         self._last_id, self._last_new = got.frame_id, now
-        return Frame(got.image, got.captured_ns / 1e9, got.frame_id)
+        return Frame(got.image, got.captured_ns / 1e9, got.frame_id, now)
 
     def _follow_restarted_writer(self) -> None:
         try:

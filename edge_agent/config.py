@@ -81,9 +81,7 @@ class CanConfig:
         require_positive(self, "heartbeat_period_s", "sync_period_s", "connect_timeout_s", "sdo_timeout_s")
         heartbeat_ms = round(self.heartbeat_period_s * 1000)
         if heartbeat_ms < 1 or 3 * heartbeat_ms > 0xFFFF:  # the consumer time (0x1016) is 16 bits of ms
-            raise ConfigError(
-                f"can.heartbeat_period_s = {self.heartbeat_period_s} does not fit CiA 301 (1 ms .. 21 s)"
-            )
+            raise ConfigError(f"can.heartbeat_period_s = {self.heartbeat_period_s} does not fit CiA 301 (1 ms .. 21 s)")
         if not 0 <= self.quick_stop_option <= 8:
             raise ConfigError(f"can.quick_stop_option must be a CiA 402 option code 0..8, not {self.quick_stop_option}")
         if not 0 <= self.realtime_priority <= 99:

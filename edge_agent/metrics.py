@@ -10,6 +10,8 @@ from services.domain import FallbackReason, Mode
 from services.metrics import latency_buckets
 
 MODE_VALUES: dict[Mode, int] = {m: i for i, m in enumerate(Mode)}
+# Around the frame periods of 60, 30 and 15 fps, finer where a 30 fps step's budget runs out.
+FRAME_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.0167, 0.02, 0.025, 0.03, 0.0333, 0.04, 0.05, 0.0667, 0.1, 0.2, 0.5)
 
 
 class EdgeMetrics:
@@ -75,6 +77,28 @@ class EdgeMetrics:
             "bilivla_edge_views_before_move_total",
             "Model steps decided on a frame captured before the previous motion command went to the drives "
             "(no newer frame within camera.view_after_move_wait_s): a camera slower than the step rate.",
+            registry=registry,
+        )
+        # Whether the frame after a step can show its move: capture → command must stay under one frame
+        # period (33 ms at 30 fps); the camera's own latency is the first part of it.
+        self.camera_latency = Histogram(
+            "bilivla_edge_camera_latency_seconds",
+            "From a model step's frame's capture stamp to its arrival at the edge (the camera's own latency).",
+            buckets=FRAME_BUCKETS,
+            registry=registry,
+        )
+        self.capture_to_command = Histogram(
+            "bilivla_edge_capture_to_command_seconds",
+            "From a model step's frame's capture stamp to its command going to the drives: under one frame "
+            "period, the next frame can show the move; over it, the next step waits a frame more.",
+            buckets=FRAME_BUCKETS,
+            registry=registry,
+        )
+        self.frames_between_steps = Histogram(
+            "bilivla_edge_frames_between_steps",
+            "Camera frames from one model step's frame to the next's (1: a step on every frame; 2: a frame "
+            "went by because it was captured before the step's move; 0: two steps on one frame).",
+            buckets=(0, 1, 2, 3, 5, 10),
             registry=registry,
         )
         self.drive_faults = Counter(

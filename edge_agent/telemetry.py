@@ -109,6 +109,7 @@ class MetricsSubscriber:
 
     def __init__(self, metrics: EdgeMetrics) -> None:
         self.metrics = metrics
+        self._last_frame: int | None = None  # the frame index of the last model step
 
     def on_step(self, record: StepRecord) -> None:
         m = self.metrics
@@ -120,6 +121,8 @@ class MetricsSubscriber:
         if command.clamped:
             m.clamped.inc()
         result = record.result
+        if result is None:  # an operator's command, a pause: the next model step starts a new run of frames
+            self._last_frame = None
         if result is not None:
             m.steps.inc()
             m.decision_latency.observe(result.latency_s)
@@ -131,6 +134,14 @@ class MetricsSubscriber:
                 m.request_retries.inc()
             if record.view_before_move:
                 m.views_before_move.inc()
+            frame = record.frame
+            if frame is not None:
+                if frame.arrived_mono:
+                    m.camera_latency.observe(max(0.0, frame.arrived_mono - frame.captured_mono))
+                m.capture_to_command.observe(max(0.0, record.sent_mono - frame.captured_mono))
+                last, self._last_frame = self._last_frame, frame.index
+                if last is not None and frame.index >= last:  # a restarted camera numbers afresh: skipped
+                    m.frames_between_steps.observe(frame.index - last)
         if record.frame is not None:
             m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))
 

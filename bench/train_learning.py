@@ -122,7 +122,8 @@ def evaluate_version(registry: Path, ref: str, dataset: Path) -> dict[str, Any]:
     verify(manifest, registry)  # as the server does before it loads a version
     backend = QwenVLBackend(**backend_options(manifest, registry), device="cpu")  # type: ignore[arg-type]
     backend.load()
-    return evaluate_backend(backend, dataset, HELD_OUT)["total"]
+    scores = evaluate_backend(backend, dataset, HELD_OUT)
+    return {**scores["total"], "tasks": scores["tasks"]}
 
 
 # The closed loop's protocol deviations on this 2-core host (Table 1's, docs/evaluation.md): the tiny
@@ -237,7 +238,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             loops[stage_name] = closed_loop(registry, version, args.closed_loop_trials, args.closed_loop_seed, where)
 
     def figures(total: dict[str, Any]) -> dict[str, Any]:
-        return {"pr": total["pr"], "miou": total["miou"], "format_failures": total["format_failures"]}
+        out = {"pr": total["pr"], "miou": total["miou"], "format_failures": total["format_failures"]}
+        if "tasks" in total:  # per task, for Table 1's cells
+            out["tasks"] = {task: {"pr": row["pr"], "miou": row["miou"]} for task, row in total["tasks"].items()}
+        return out
 
     return {
         "load_average": {"start": [round(v, 2) for v in load_start], "end": [round(v, 2) for v in os.getloadavg()]},

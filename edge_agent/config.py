@@ -37,8 +37,11 @@ class CameraConfig:
     # it decides on the newest frame anyway (counted in bilivla_edge_views_before_move_total). At a step
     # rate near the camera rate the newest frame often predates the last move, and a decision on a view
     # that does not show the last move repeats it: at 30 Hz the entry stage oscillated between opposite
-    # bends (edge_agent.agent). 0: never wait.
-    view_after_move_wait_s: float = 0.05
+    # bends (edge_agent.agent). 0: never wait. Long enough for the frame after next: when a step's capture →
+    # command passes one frame period, the frame that shows its move comes two periods plus the camera's
+    # latency after the one it used (~87 ms at 30 fps with the simulator's 20 ms). At 50 ms, 233 of 1367
+    # steps of a 30 Hz soak gave up and decided on a view before the move; at 100 ms, 4 of 1371.
+    view_after_move_wait_s: float = 0.1
     # How long the edge waits at start for the camera's first frame before refusing to start.
     first_frame_timeout_s: float = 10.0
 

@@ -77,7 +77,8 @@ soak: setup
 	$(PY) bench/heartbeat_soak.py --minutes $(MINUTES) --out artifacts/bench/heartbeat_soak.json
 
 ## Does training learn? SFT then GRPO of a somewhat larger tiny Qwen3-VL for about an hour on the CPU
-## (PR / mIoU on the held-out split, the GRPO temperature probe, each reward term's gain).
+## (PR / mIoU on the held-out split, the GRPO temperature probe, each reward term's gain), then SR of
+## both through bilivla eval (3 trials a task; Table 1 used --closed-loop-trials 11).
 bench-learning: setup
 	$(PY) -m bench.train_learning --work artifacts/learning --out artifacts/bench/train_learning.json
 

@@ -176,6 +176,7 @@ def soak(
     max_episodes: int,
     max_wall_s: float,
     difficulty: str = "easy",
+    edge_sets: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -203,6 +204,7 @@ def soak(
             "--set",
             f"recorder.directory={out / 'soak-recordings'}",
             *((SIM_CAN_ARGS + SIM_CAMERA_ARGS) if margins else []),
+            *(arg for setting in edge_sets for arg in ("--set", setting)),
         ]
         session = open_session(ZenohConfig(mode="client", connect=[endpoint]))
         try:
@@ -259,6 +261,7 @@ def soak(
         "difficulty": difficulty,
         "deadline_s": deadline,
         "can_margins": margins,
+        "edge_sets": list(edge_sets),
         "model_steps": steps,
         "steps_per_s": round(steps / window, 2) if window else None,
         "request_failures": dict(failures),
@@ -311,6 +314,13 @@ def main() -> None:
         "--max-wall", type=float, default=3600.0, help="Start no episode after this many seconds (a loaded host)."
     )
     parser.add_argument("--sim-can-margins", action="store_true", help="The demo's 1 s SDOs and 0.5 s frame age.")
+    parser.add_argument(
+        "--edge-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="An edge config override for every episode (bilivla edge --set), repeatable: for A/B runs.",
+    )
     parser.add_argument("--demo-seeds", default=",".join(map(str, DEMO_SEEDS)), help="Comma-separated; empty: skip.")
     parser.add_argument("--out", type=Path, default=ROOT / "artifacts" / "bench" / "edge_soak.json")
     args = parser.parse_args()
@@ -329,6 +339,7 @@ def main() -> None:
         args.max_episodes,
         args.max_wall,
         args.difficulty,
+        tuple(args.edge_set),
     )
     seeds = tuple(int(s) for s in args.demo_seeds.split(",") if s.strip())
     demos = demo_runs(seeds, args.step_hz, work) if seeds else []

@@ -39,8 +39,9 @@ class CameraConfig:
     # that does not show the last move repeats it: at 30 Hz the entry stage oscillated between opposite
     # bends (edge_agent.agent). 0: never wait. Long enough for the frame after next: when a step's capture →
     # command passes one frame period, the frame that shows its move comes two periods plus the camera's
-    # latency after the one it used (~87 ms at 30 fps with the simulator's 20 ms). At 50 ms, 233 of 1367
-    # steps of a 30 Hz soak gave up and decided on a view before the move; at 100 ms, 4 of 1371.
+    # latency after the one it used (~87 ms at 30 fps with the simulator's 20 ms). 30 Hz soaks, 60 s, idle:
+    # at 50 ms 24.4 steps/s, 18.2 % of them on a view from before the last move; at 100 ms 20.1 steps/s,
+    # 2.3 % (decisions on a view that shows the last move: 20.0 and 19.6 a second).
     view_after_move_wait_s: float = 0.1
     # How long the edge waits at start for the camera's first frame before refusing to start.
     first_frame_timeout_s: float = 10.0

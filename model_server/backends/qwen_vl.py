@@ -28,7 +28,7 @@ import importlib.util
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -469,24 +469,17 @@ class QwenVLBackend(Backend):
 
     def _result(self, batch: GrammarBatch, index: int, stats: InferenceStats) -> BackendResult:
         row = batch.rows[index]
-        raw, tokens = str(self.tokenizer.decode(row.tokens)), tuple(row.tokens)
+        raw = str(self.tokenizer.decode(row.tokens))
+        failed = BackendResult(ok=False, raw_output=raw, stats=stats, tokens=tuple(row.tokens))
         if row.cut:
             error = f"{CUT_AT_MAX_TOKENS}={row.max_tokens} before the decision was complete"
-            return BackendResult(ok=False, raw_output=raw, error=error, stats=stats, cut=True, tokens=tokens)
+            return replace(failed, error=error, cut=True)
         if row.error:
-            return BackendResult(ok=False, raw_output=raw, error=row.error, stats=stats, tokens=tokens)
+            return replace(failed, error=row.error)
         parsed = parse_decision(raw)
         if isinstance(parsed, FormatFailure):
-            return BackendResult(ok=False, raw_output=raw, error=parsed.reason, stats=stats, tokens=tokens)
-        return BackendResult(
-            ok=True,
-            target=parsed.target,
-            box=parsed.box,
-            action=parsed.action,
-            raw_output=raw,
-            stats=stats,
-            tokens=tokens,
-        )
+            return replace(failed, error=parsed.reason)
+        return replace(failed, ok=True, target=parsed.target, box=parsed.box, action=parsed.action)
 
 
 def _generator(sampling: Sampling) -> torch.Generator | None:

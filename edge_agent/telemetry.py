@@ -123,7 +123,7 @@ class MetricsSubscriber:
         result = record.result
         if result is None:  # an operator's command, a pause: the next model step starts a new run of frames
             self._last_frame = None
-        if result is not None:
+        else:
             m.steps.inc()
             m.decision_latency.observe(result.latency_s)
             for reason, count in result.discarded.items():
@@ -134,16 +134,18 @@ class MetricsSubscriber:
                 m.request_retries.inc()
             if record.view_before_move:
                 m.views_before_move.inc()
-            frame = record.frame
-            if frame is not None:
-                if frame.arrived_mono:
-                    m.camera_latency.observe(max(0.0, frame.arrived_mono - frame.captured_mono))
-                m.capture_to_command.observe(max(0.0, record.sent_mono - frame.captured_mono))
-                last, self._last_frame = self._last_frame, frame.index
-                if last is not None and frame.index >= last:  # a restarted camera numbers afresh: skipped
-                    m.frames_between_steps.observe(frame.index - last)
-        if record.frame is not None:
-            m.frame_age.set(max(0.0, record.sent_mono - record.frame.captured_mono))
+        frame = record.frame
+        if frame is None:
+            return
+        since_capture = max(0.0, record.sent_mono - frame.captured_mono)
+        m.frame_age.set(since_capture)
+        if result is not None:  # where a model step's frame period went
+            if frame.arrived_mono:
+                m.camera_latency.observe(max(0.0, frame.arrived_mono - frame.captured_mono))
+            m.capture_to_command.observe(since_capture)
+            last, self._last_frame = self._last_frame, frame.index
+            if last is not None and frame.index >= last:  # a restarted camera numbers afresh: skipped
+                m.frames_between_steps.observe(frame.index - last)
 
 
 class ZenohTelemetry:

@@ -229,6 +229,11 @@ class Console:
         return snap
 
     # ------------------------------------------------------------------ commands
+    def refuse_command(self, reason: str, what: str, client: str, origin: str | None, detail: str) -> None:
+        """Count (``bilivla_console_commands_refused_total``) and log a refused command; nothing is sent."""
+        self.refused.labels(reason=reason).inc()
+        log.warning("console refused %s from %s (origin %s): %s", what, client, origin, detail)
+
     async def command(self, target: ControlCommand | Stage, origin: str) -> None:
         """Send one command to the cart (in its topic's thread). Raises what CartLink raises."""
         assert self._loop is not None
@@ -312,9 +317,7 @@ class Console:
             return JSONResponse(self.snapshot())
 
         def refuse(request: Request, reason: str, what: str, status: int, detail: str) -> HTTPException:
-            self.refused.labels(reason=reason).inc()
-            origin = request.headers.get("origin")
-            log.warning("console refused %s from %s (origin %s): %s", what, client_of(request), origin, detail)
+            self.refuse_command(reason, what, client_of(request), request.headers.get("origin"), detail)
             return HTTPException(status, detail)
 
         async def http_command(request: Request, target: ControlCommand | Stage) -> JSONResponse:
@@ -363,9 +366,9 @@ class Console:
         @app.websocket("/ws")
         async def ws(websocket: WebSocket) -> None:
             if not same_origin(websocket.headers):
-                self.refused.labels(reason="cross_origin").inc()
-                origin, client = websocket.headers.get("origin"), client_of(websocket)
-                log.warning("console refused the live view (WebSocket) from %s: origin %s", client, origin)
+                origin = websocket.headers.get("origin")
+                detail = "the live view needs the page's own origin"
+                self.refuse_command("cross_origin", "the live view (WebSocket)", client_of(websocket), origin, detail)
                 await websocket.close(code=1008, reason="cross-origin console connection refused")
                 return
             reason = auth.check(websocket.cookies.get(COOKIE))
@@ -400,8 +403,8 @@ class Console:
                     ack["ok"] = True
                 except (ValueError, AttributeError) as exc:
                     ack["error"] = str(exc)
-                    self.refused.labels(reason="unknown_command").inc()
-                    log.warning("console refused a command from %s: %s", client, exc)
+                    origin = websocket.headers.get("origin")
+                    self.refuse_command("unknown_command", "a command (WebSocket)", client, origin, str(exc))
                 except Exception as exc:  # the Zenoh put failed: the operator must know
                     log.exception("command from %s failed", client)
                     ack["error"] = f"not sent: {exc}"

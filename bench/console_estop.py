@@ -258,6 +258,12 @@ class NodeScript:
             if event["event"] in ("failed", "exit", "result"):
                 raise AssertionError(f"browser script ended before {name!r}: {event}; stderr in {self._log.name}")
 
+    def wait_end(self, timeout_s: float, ends: tuple[str, ...] = ("result", "failed", "exit")) -> dict[str, Any]:
+        """Skip to the script's last word: the first event named in ``ends`` (each within ``timeout_s``)."""
+        while (event := self.next(timeout_s))["event"] not in ends:
+            pass
+        return event
+
     def reply(self, word: str) -> None:
         assert self.proc.stdin is not None
         self.proc.stdin.write(word + "\n")

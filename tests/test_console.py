@@ -312,8 +312,7 @@ def test_live_view_in_chromium_while_idle_and_paused(console_service: tuple[str,
         executed.decision.CopyFrom(pb.Decision(seq=5, action=pb.ACTION_FORWARD, target=pb.TARGET_PAPILLA))
         edge.session.put(keys.executed(edge.cart_id), executed.SerializeToString())
         script.reply("ok")
-        while (event := script.next(30))["event"] not in ("result", "failed", "exit"):
-            pass
+        event = script.wait_end(30)
     finally:
         code = script.close()
     events = {e["event"]: e for e in script.seen}
@@ -395,9 +394,7 @@ def test_console_in_chromium(tmp_path: Path) -> None:
             script.wait_for("kill-edge", 20)
             stack.kill("edge")
             script.reply("killed")
-            while (event := script.next(30))["event"] not in ("result", "failed", "exit"):
-                pass
-            result = event
+            result = script.wait_end(30)
         finally:
             code = script.close()
             events = script.seen
@@ -460,8 +457,7 @@ def test_estop_in_chromium_before_the_script_runs(console_service: tuple[str, Fa
         wait_for(lambda: len(edge.controls) >= 2, 5, "the page's estop on Zenoh")
         time.sleep(0.3)
         script.reply("ok")
-        while (event := script.next(30))["event"] not in ("result", "failed", "exit"):
-            pass
+        event = script.wait_end(30)
     finally:
         code = script.close()
     events = {e["event"]: e for e in script.seen}

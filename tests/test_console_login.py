@@ -267,8 +267,7 @@ def test_console_login_in_chromium(served: Served, tmp_path: Path) -> None:
         script.wait_for("estop-key", 40)
         wait_for(lambda: len(served.edge.controls) == 2, 5, "the Escape estop on Zenoh")
         script.reply("ok")
-        while (event := script.next(30))["event"] not in ("result", "failed", "exit"):
-            pass
+        event = script.wait_end(30)
     finally:
         code = script.close()
     assert event["event"] == "result" and code == 0 and event["errors"] == [], (event, script.seen[-5:])

@@ -709,8 +709,7 @@ def test_the_console_shows_an_unknown_position_as_unknown(request: pytest.Fixtur
     page = ROOT / "tests/console/unknown_position.mjs"
     script = NodeScript(page, {"CONSOLE_URL": f"http://{host}/"}, tmp_path / "node.log")
     try:
-        while (event := script.next(60))["event"] not in ("result", "error", "exit"):
-            pass
+        event = script.wait_end(60, ends=("result", "error", "exit"))
     finally:
         script.close()
     assert event["event"] == "result" and len(event["rows"]) == 3 and not event["errors"], event

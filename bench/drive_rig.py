@@ -180,8 +180,16 @@ def close_in_order(*parts: Any) -> None:
         part.close()
 
 
+_SAYING = threading.Lock()
+
+
 def say(event: str, **fields: Any) -> None:
-    print(json.dumps({"event": event, **fields}), flush=True)
+    """One event as one JSON line on stdout. Safe from any thread: ``print`` writes the text and its newline
+    apart, so two threads (a drive fault's callback and the main loop) could put two events on one line."""
+    line = json.dumps({"event": event, **fields}) + "\n"
+    with _SAYING:
+        sys.stdout.write(line)
+        sys.stdout.flush()
 
 
 class StillCamera(CameraSource):
